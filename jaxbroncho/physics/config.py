@@ -1,0 +1,251 @@
+"""Robot configuration (frozen, validated) and the fixed robot model pytree.
+
+Owns the physical parameters of the dual-segment robot (outer sheath, inner
+endoscope) and its actuation limits. Knows nothing about airways, rendering or
+RL. Everything is SI: metres, pascals, newtons, radians.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+# Index order of the paper's 12 discrete actions (one per step).
+ACTION_NAMES = (
+    "sheath_insert",  # 0: sheath insertion +step
+    "sheath_retract",  # 1: sheath insertion -step
+    "sheath_bend_x_pos",  # 2: sheath bend +0.2 rad in its xOz plane
+    "sheath_bend_x_neg",  # 3: sheath bend -0.2 rad in its xOz plane
+    "sheath_bend_y_pos",  # 4: sheath bend +0.2 rad in its yOz plane
+    "sheath_bend_y_neg",  # 5: sheath bend -0.2 rad in its yOz plane
+    "endo_extend",  # 6: endoscope extension +step
+    "endo_retract",  # 7: endoscope extension -step
+    "endo_bend_x_pos",  # 8
+    "endo_bend_x_neg",  # 9
+    "endo_bend_y_pos",  # 10
+    "endo_bend_y_neg",  # 11
+)
+NUM_ACTIONS = len(ACTION_NAMES)
+
+
+def _check(name: str, value: float, lo: float, hi: float, lo_open: bool = True) -> None:
+    ok = (value > lo if lo_open else value >= lo) and value <= hi and math.isfinite(value)
+    if not ok:
+        bracket = "(" if lo_open else "["
+        raise ValueError(f"RobotConfig.{name}={value!r} must lie in {bracket}{lo}, {hi}]")
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotConfig:
+    """Dual-segment robot: outer sheath and inner endoscope on one centreline.
+
+    Material and section values are the paper's (section III-A); diameters are
+    the annular sections they imply (ANATOMY.md). The deployed rod is split into
+    ``n_sheath`` equal elements over the sheath's insertion and ``n_endo`` equal
+    elements over the endoscope's extension beyond the sheath tip.
+
+    Attributes:
+      sheath_E, endo_E: Young's modulus, Pa (510 MPa, 307 MPa).
+      sheath_A, endo_A: cross-section area, m^2 (9.30e-6, 2.83e-6).
+      sheath_I, endo_I: second moment of area, m^4 (19.233e-12, 1.817e-12).
+      sheath_length, endo_length: total tube length, m (0.7 each); bounds the
+        insertion and extension.
+      sheath_diameter, endo_diameter: outer diameter for contact, m
+        (4.74e-3, 2.63e-3).
+      sheath_bend_length, endo_bend_length: cable-driven distal section, m
+        (0.03, 0.02).
+      sheath_bend_max, endo_bend_max: limit on the total bend angle
+        |(bend_xOz, bend_yOz)| of the section, rad (pi/2, 2.6).
+      insertion_min, insertion_max: sheath length deployed past the entry, m
+        (0.01, 0.35).
+      extension_min, extension_max: endoscope length past the sheath tip, m
+        (0.002, 0.08); the minimum is positive so endoscope elements keep a
+        length.
+      insertion_init, extension_init: state made by ``init_state``, m
+        (0.02, 0.005).
+      step_translation: insertion/extension change of one action, m (3e-3).
+      step_bend: bend change of one action, rad (0.2).
+      n_sheath, n_endo: element counts (20, 8).
+      contact_stiffness: penalty stiffness per contact sample, N/m (2e4); a
+        1 N contact sinks 0.05 mm into the wall.
+      max_iters: cap on Newton iterations per solve (24).
+      tol: absolute residual tolerance, the largest joint-torque imbalance,
+        N m (1e-5).
+      rtol: relative tolerance (1e-4), times the load moment scale
+        L * sum |F_m| (float32 rounds the residual at about 1e-6 of it).
+      max_rotation: largest change of one joint angle in one Newton step, rad
+        (0.3).
+    """
+
+    sheath_E: float = 510e6
+    sheath_A: float = 9.30e-6
+    sheath_I: float = 19.233e-12
+    endo_E: float = 307e6
+    endo_A: float = 2.83e-6
+    endo_I: float = 1.817e-12
+    sheath_length: float = 0.7
+    endo_length: float = 0.7
+    sheath_diameter: float = 4.74e-3
+    endo_diameter: float = 2.63e-3
+    sheath_bend_length: float = 0.03
+    endo_bend_length: float = 0.02
+    sheath_bend_max: float = math.pi / 2
+    endo_bend_max: float = 2.6
+    insertion_min: float = 0.01
+    insertion_max: float = 0.35
+    extension_min: float = 0.002
+    extension_max: float = 0.08
+    insertion_init: float = 0.02
+    extension_init: float = 0.005
+    step_translation: float = 3e-3
+    step_bend: float = 0.2
+    n_sheath: int = 20
+    n_endo: int = 8
+    contact_stiffness: float = 2e4
+    max_iters: int = 24
+    tol: float = 1e-5
+    rtol: float = 1e-4
+    max_rotation: float = 0.3
+
+    def __post_init__(self):
+        for name in ("sheath_E", "endo_E"):
+            _check(name, getattr(self, name), 0.0, 1e12)
+        for name in ("sheath_A", "endo_A"):
+            _check(name, getattr(self, name), 0.0, 1e-2)
+        for name in ("sheath_I", "endo_I"):
+            _check(name, getattr(self, name), 0.0, 1e-6)
+        for name in ("sheath_length", "endo_length"):
+            _check(name, getattr(self, name), 0.0, 5.0)
+        for name in ("sheath_diameter", "endo_diameter"):
+            _check(name, getattr(self, name), 0.0, 0.05)
+        if self.endo_diameter >= self.sheath_diameter:
+            raise ValueError(
+                f"RobotConfig.endo_diameter={self.endo_diameter} must be below "
+                f"sheath_diameter={self.sheath_diameter} (the endoscope runs inside)"
+            )
+        _check("sheath_bend_length", self.sheath_bend_length, 0.0, self.sheath_length)
+        _check("endo_bend_length", self.endo_bend_length, 0.0, self.endo_length)
+        _check("sheath_bend_max", self.sheath_bend_max, 0.0, 2 * math.pi, lo_open=False)
+        _check("endo_bend_max", self.endo_bend_max, 0.0, 2 * math.pi, lo_open=False)
+        _check("insertion_min", self.insertion_min, 0.0, self.sheath_length)
+        _check("insertion_max", self.insertion_max, self.insertion_min, self.sheath_length)
+        _check("extension_min", self.extension_min, 0.0, self.endo_length)
+        _check("extension_max", self.extension_max, self.extension_min, self.endo_length)
+        _check("insertion_init", self.insertion_init, self.insertion_min, self.insertion_max,
+               lo_open=False)
+        _check("extension_init", self.extension_init, self.extension_min, self.extension_max,
+               lo_open=False)
+        _check("step_translation", self.step_translation, 0.0, 0.05)
+        _check("step_bend", self.step_bend, 0.0, math.pi)
+        for name in ("n_sheath", "n_endo"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 1 <= v <= 512:
+                raise ValueError(f"RobotConfig.{name}={v!r} must be an int in [1, 512]")
+        _check("contact_stiffness", self.contact_stiffness, 0.0, 1e8, lo_open=False)
+        if not isinstance(self.max_iters, int) or not 1 <= self.max_iters <= 1000:
+            raise ValueError(
+                f"RobotConfig.max_iters={self.max_iters!r} must be an int in [1, 1000]"
+            )
+        _check("tol", self.tol, 0.0, 1.0)
+        _check("rtol", self.rtol, 0.0, 1.0, lo_open=False)
+        _check("max_rotation", self.max_rotation, 0.0, math.pi)
+
+
+@struct.dataclass
+class RobotModel:
+    """Fixed robot data (MJX ``Model`` analogue). Arrays are differentiable.
+
+    Attributes:
+      EI_sheath, EI_endo: () bending stiffness, N m^2.
+      EA_sheath, EA_endo: () axial stiffness, N (reported; the rod is
+        inextensible, EA / EI makes stretch negligible at these lengths).
+      r_sheath, r_endo: () outer radius, m.
+      bend_length: (2,) bending-section length of sheath, endoscope, m.
+      bend_max: (2,) total bend limit of sheath, endoscope, rad.
+      act_init: (6,) actuation of ``init_state``, same layout.
+      act_lo, act_hi: (6,) actuation limits, layout of ``Actuation.vector``
+        (m, rad, rad, m, rad, rad); the bend rows bound each component.
+      step_translation, step_bend: () action increments, m and rad.
+      contact_stiffness: () N/m.
+      tol: () absolute residual tolerance, N m; rtol: () relative.
+      max_rotation: () rad.
+      n_sheath, n_endo, max_iters: static ints.
+    """
+
+    EI_sheath: jax.Array
+    EI_endo: jax.Array
+    EA_sheath: jax.Array
+    EA_endo: jax.Array
+    r_sheath: jax.Array
+    r_endo: jax.Array
+    bend_length: jax.Array
+    bend_max: jax.Array
+    act_init: jax.Array
+    act_lo: jax.Array
+    act_hi: jax.Array
+    step_translation: jax.Array
+    step_bend: jax.Array
+    contact_stiffness: jax.Array
+    tol: jax.Array
+    rtol: jax.Array
+    max_rotation: jax.Array
+    n_sheath: int = struct.field(pytree_node=False, default=20)
+    n_endo: int = struct.field(pytree_node=False, default=8)
+    max_iters: int = struct.field(pytree_node=False, default=24)
+
+    @property
+    def n_elements(self) -> int:
+        """Number of rod elements N (joints at nodes 0..N-1, tip at node N)."""
+        return self.n_sheath + self.n_endo
+
+    @property
+    def n_contacts(self) -> int:
+        """Number of contact samples M = 2N (every node past the base and every midpoint)."""
+        return 2 * self.n_elements
+
+
+def make_model(config: RobotConfig, dtype=jnp.float32) -> RobotModel:
+    """Build the model pytree from a validated config (arrays of ``dtype``)."""
+
+    def a(x):
+        return jnp.asarray(x, dtype)
+
+    c = config
+    return RobotModel(
+        EI_sheath=a(c.sheath_E * c.sheath_I),
+        EI_endo=a(c.endo_E * c.endo_I),
+        EA_sheath=a(c.sheath_E * c.sheath_A),
+        EA_endo=a(c.endo_E * c.endo_A),
+        r_sheath=a(c.sheath_diameter / 2),
+        r_endo=a(c.endo_diameter / 2),
+        bend_length=a([c.sheath_bend_length, c.endo_bend_length]),
+        bend_max=a([c.sheath_bend_max, c.endo_bend_max]),
+        act_init=a([c.insertion_init, 0.0, 0.0, c.extension_init, 0.0, 0.0]),
+        act_lo=a([c.insertion_min, -c.sheath_bend_max, -c.sheath_bend_max,
+                  c.extension_min, -c.endo_bend_max, -c.endo_bend_max]),
+        act_hi=a([c.insertion_max, c.sheath_bend_max, c.sheath_bend_max,
+                  c.extension_max, c.endo_bend_max, c.endo_bend_max]),
+        step_translation=a(c.step_translation),
+        step_bend=a(c.step_bend),
+        contact_stiffness=a(c.contact_stiffness),
+        tol=a(c.tol),
+        rtol=a(c.rtol),
+        max_rotation=a(c.max_rotation),
+        n_sheath=c.n_sheath,
+        n_endo=c.n_endo,
+        max_iters=c.max_iters,
+    )
+
+
+def with_youngs_moduli(model: RobotModel, E_sheath, E_endo, config: RobotConfig) -> RobotModel:
+    """Replace the Young's moduli (Pa, traced or not) keeping sections; for gradients."""
+    return model.replace(
+        EI_sheath=E_sheath * config.sheath_I,
+        EI_endo=E_endo * config.endo_I,
+        EA_sheath=E_sheath * config.sheath_A,
+        EA_endo=E_endo * config.endo_A,
+    )
