@@ -193,9 +193,12 @@ def equilibrium(model: RobotModel, grid: SDFGrid, lay: rod.Layout, theta0: jax.A
         mat = jax.vmap(lin)(eye).reshape(y.size, y.size).T
         return jnp.linalg.solve(mat, y.reshape(-1)).reshape(shape)
 
-    theta, it = jax.lax.custom_root(prob.residual, theta0, lambda _, x0: prob.newton(x0),
-                                    tangent_solve, has_aux=True)
-    return theta, it, prob
+    def newton(_, x0):
+        theta, it = prob.newton(x0)
+        return theta, it.astype(x0.dtype)  # float aux: custom_root gives it a zero tangent
+
+    theta, it = jax.lax.custom_root(prob.residual, theta0, newton, tangent_solve, has_aux=True)
+    return theta, it.astype(jnp.int32), prob
 
 
 def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
@@ -214,6 +217,7 @@ def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
     """
     dt = state.theta.dtype
     tip_force = jnp.zeros(3, dt) if tip_force is None else jnp.asarray(tip_force, dt)
+    entry, entry_dir = jnp.asarray(entry, dt), jnp.asarray(entry_dir, dt)
     lay = rod.layout(model, state.actuation)
     theta0 = rod.remap(state.theta, state.rest, state.arc, lay)
     theta, it, prob = equilibrium(model, grid, lay, theta0, entry, entry_dir, tip_force)

@@ -1,0 +1,171 @@
+"""Tests of the robot mechanics: analytic cases, contact, jit/vmap/grad, limits, NaN guard."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbroncho.airways.sdf import Capsules, bake_capsules
+from jaxbroncho.physics import (
+    ACTION_NAMES,
+    Actuation,
+    RobotConfig,
+    apply_action,
+    apply_actuation,
+    backbone,
+    contact_force_max,
+    free_space_grid,
+    init_state,
+    make_model,
+    solve,
+    step,
+    tip_pose,
+    validate,
+)
+
+ENTRY = jnp.zeros(3)
+DOWN = jnp.asarray([0.0, 0.0, -1.0])
+TINY = RobotConfig(n_sheath=8, n_endo=4)
+
+
+@pytest.fixture(scope="module")
+def tube():
+    """Straight tube of radius 5 mm down -z, 12 cm long."""
+    caps = Capsules(a=np.asarray([[[0.0, 0.0, 0.01]]]), b=np.asarray([[[0.0, 0.0, -0.12]]]),
+                    ra=np.full((1, 1), 5e-3), rb=np.full((1, 1), 5e-3), k=np.full((1,), 1e-3))
+    return bake_capsules(caps, spacing=0.5e-3, band=3e-3)
+
+
+@pytest.fixture(scope="module")
+def bent():
+    return validate.bent_tube_grid()
+
+
+def _act(ins, sb, ext, eb):
+    return Actuation(jnp.asarray(ins), jnp.asarray(sb, jnp.float32), jnp.asarray(ext),
+                     jnp.asarray(eb, jnp.float32))
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="sheath_E"):
+        RobotConfig(sheath_E=-1.0)
+    with pytest.raises(ValueError, match="endo_diameter"):
+        RobotConfig(endo_diameter=5e-3)
+    with pytest.raises(ValueError, match="n_endo"):
+        RobotConfig(n_endo=0)
+
+
+def test_analytic_cases():
+    assert validate.arc_case() < 0.01
+    assert validate.cantilever_case() < 0.01
+    assert validate.large_deflection_case() < 0.03
+
+
+def test_action_order_and_limits():
+    model = make_model(TINY)
+    grid = free_space_grid()
+    s = jax.jit(init_state)(model, grid, ENTRY, DOWN)
+    assert len(ACTION_NAMES) == 12
+    v0 = np.asarray(s.actuation.vector)
+    for a, (slot, sign) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1)] * 2):
+        slot += 3 * (a // 6)
+        v = np.asarray(apply_action(model, s, a).actuation.vector)
+        size = TINY.step_translation if slot % 3 == 0 else TINY.step_bend
+        expect = np.clip(v0[slot] + sign * size, np.asarray(model.act_lo)[slot],
+                         np.asarray(model.act_hi)[slot])
+        assert v[slot] == pytest.approx(expect, abs=1e-7)
+    with pytest.raises(ValueError, match="action"):
+        apply_action(model, s, 12)
+    with pytest.raises(ValueError, match="insertion"):
+        apply_actuation(model, s, _act(1.0, [0, 0], 0.01, [0, 0]))
+    # Inside jit: clipped and flagged.
+    s2 = jax.jit(apply_actuation)(model, s, _act(1.0, [3.0, 0.0], 0.01, [0, 0]))
+    assert bool(s2.clipped)
+    assert float(s2.actuation.insertion) == pytest.approx(TINY.insertion_max)
+    assert float(jnp.linalg.norm(s2.actuation.sheath_bend)) == pytest.approx(TINY.sheath_bend_max)
+    # Retracting at the minimum is a clipped no-op.
+    s3 = jax.jit(apply_action)(model, s.replace(actuation=_act(TINY.insertion_min, [0, 0], 0.01,
+                                                                [0, 0])), 1)
+    assert bool(s3.clipped)
+
+
+def test_tip_pose_backbone_and_bend_direction():
+    model = make_model(TINY)
+    grid = free_space_grid()
+    s = jax.jit(init_state)(model, grid, ENTRY, DOWN)
+    s = jax.jit(solve)(model, grid, apply_actuation(model, s, _act(0.06, [0, 0], 0.03, [0.8, 0])),
+                       ENTRY, DOWN)
+    pos, rot = tip_pose(model, s)
+    assert bool(s.converged)
+    assert float(pos[0]) > 0.0  # +xOz bend turns the tip towards local (= world) +x
+    np.testing.assert_allclose(np.asarray(rot.T @ rot), np.eye(3), atol=1e-5)
+    bb = backbone(model, s, 10)
+    assert bb.shape == (10, 3)
+    np.testing.assert_allclose(np.asarray(bb[0]), 0.0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(bb[-1]), np.asarray(pos), atol=1e-6)
+
+
+def test_contact_straight_tube(tube):
+    """A bent tip pushed into a straight tube leans on the wall, without deep penetration."""
+    model = make_model(TINY)
+    s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    f = jax.jit(step)
+    for a in [0] * 15 + [2] * 6:
+        s = f(model, tube, s, a, ENTRY, DOWN)
+    assert bool(s.converged) and not bool(s.nonfinite)
+    assert float(contact_force_max(s)) > 0.0
+    assert float(s.penetration) < 0.5e-3
+    assert float(jnp.max(jnp.linalg.norm(s.nodes[:, :2], axis=1))) < 5e-3
+
+
+def test_contact_around_bend(bent):
+    """Inserted past the bend, the rod follows the tube (tip moves towards +x)."""
+    model = make_model(TINY)
+    s = jax.jit(init_state)(model, bent, ENTRY, DOWN)
+    f = jax.jit(step)
+    for _ in range(30):
+        s = f(model, bent, s, 6 if float(s.actuation.extension) < 0.02 else 0, ENTRY, DOWN)
+    assert bool(s.converged)
+    assert float(s.penetration) < 0.5e-3
+    assert float(s.nodes[-1, 0]) > 5e-3
+
+
+def test_vmap_and_warm_start(tube):
+    model = make_model(TINY)
+    s0 = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), s0)
+    f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
+    out = f(model, tube, batch, jnp.asarray([0, 2, 6, 10]), ENTRY, DOWN)
+    single = jax.jit(step)(model, tube, s0, 2, ENTRY, DOWN)
+    np.testing.assert_allclose(np.asarray(out.nodes[1]), np.asarray(single.nodes), atol=1e-6)
+    # Re-solving an equilibrium from itself takes no Newton iteration.
+    again = jax.jit(solve)(model, tube, single, ENTRY, DOWN)
+    assert int(again.iterations) == 0
+
+
+def test_grad_matches_finite_differences():
+    grid = free_space_grid()
+    model = make_model(TINY)
+    s0 = jax.jit(init_state)(model, grid, ENTRY, DOWN)
+
+    def tip_x(bend):
+        s = solve(model, grid, s0.replace(actuation=_act(0.05, [bend, 0.1], 0.02, [0.3, 0.0])),
+                  ENTRY, DOWN, jnp.asarray([0.0, 5e-3, 0.0]))
+        return s.nodes[-1, 0]
+
+    g = jax.jit(jax.grad(tip_x))(0.4)
+    h = 1e-3
+    fd = (jax.jit(tip_x)(0.4 + h) - jax.jit(tip_x)(0.4 - h)) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=2e-3)
+
+
+def test_nonfinite_solve_is_rejected(tube):
+    model = make_model(TINY)
+    s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    bad = s.replace(actuation=_act(0.05, [0, 0], 0.01, [0, 0]))
+    out = jax.jit(solve)(model, tube, bad, ENTRY, DOWN, jnp.asarray([jnp.nan, 0.0, 0.0]))
+    assert bool(out.nonfinite) and not bool(out.converged)
+    np.testing.assert_array_equal(np.asarray(out.nodes), np.asarray(s.nodes))
+    np.testing.assert_array_equal(np.asarray(out.actuation.vector),
+                                  np.asarray(s.actuation.vector))
+    assert np.all(np.isfinite(np.asarray(out.theta)))
