@@ -1,0 +1,283 @@
+"""Distance fields as the renderer reads them.
+
+The tracer asks a field for two things at one point: the signed distance
+(negative in the lumen, metres) and, once per ray at the hit, the distance
+with its gradient (the wall normal). Three fields answer:
+
+* ``GridField``: the airway's baked ``SDFGrid`` read through the airway
+  layer's own lookup (float32, sparse bricks). The reference.
+* ``RenderGrid``: the renderer's own copy of the field, sampled from any
+  of the others by ``bake_render_grid``: coarser (0.5 mm), half precision,
+  only the lumen and a thin band of tissue, so that it stays in cache; and
+  with a choice of memory layout. Built here, in render code, from values
+  only (the airway layer's storage format is not read).
+* ``AnalyticField``: the analytic capsule union (slow, exact; for tests).
+
+All are pytrees; all lookups take one point (3,) and are jittable,
+vmappable and differentiable in the point. This module knows nothing of
+cameras or shading.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxbroncho.airways.sdf import (
+    Capsules,
+    SDFGrid,
+    analytic_distance,
+    grid_distance,
+    grid_distance_and_gradient,
+)
+
+BRICK = 8  # cells per brick edge
+APRON = BRICK + 1  # samples per brick edge
+
+
+@struct.dataclass
+class GridField:
+    """The baked grid, read with the airway layer's trilinear lookup."""
+
+    grid: SDFGrid
+
+    def distance(self, p: jax.Array) -> jax.Array:
+        """p: (3,) metres -> () metres, negative in the lumen."""
+        return grid_distance(self.grid, p)
+
+    def distance_and_gradient(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """p: (3,) metres -> (() metres, (3,) unitless gradient)."""
+        return grid_distance_and_gradient(self.grid, p)
+
+
+@struct.dataclass
+class AnalyticField:
+    """The analytic smooth union of tapered capsules.
+
+    Attributes:
+      caps: the capsule set.
+      far: () float, metres: clamp value away from the airways.
+    """
+
+    caps: Capsules
+    far: jax.Array
+
+    def distance(self, p: jax.Array) -> jax.Array:
+        """p: (3,) metres -> () metres, negative in the lumen."""
+        return analytic_distance(self.caps, p, self.far)
+
+    def distance_and_gradient(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """p: (3,) metres -> (() metres, (3,) unitless gradient)."""
+        return jax.value_and_grad(self.distance)(p)
+
+
+@struct.dataclass
+class RenderGrid:
+    """The renderer's own sparse brick grid of the SDF (see ``bake_render_grid``).
+
+    Bricks of ``BRICK``**3 cells; a brick table maps each brick cell of the
+    box to its data, and empty bricks map to one extra brick that reads
+    ``far`` everywhere, so a lookup never branches.
+
+    Attributes:
+      origin: (3,) float32, metres: world position of sample (0, 0, 0).
+      spacing: () float32, metres: sample spacing h.
+      inv_spacing: () float32, 1/metres.
+      table: (nx, ny, nz) int32: data brick of each brick cell (the last
+        brick is the empty one).
+      data: float16 or float32, metres. ``layout == "pool"``:
+        (nbricks * 9**3,) samples with a one-sample apron, C order (brick, i,
+        j, k). ``layout == "cells"``: (nbricks * 8**3, 8), the eight corners
+        of every cell in (dx, dy, dz) C order, so a lookup is one contiguous
+        read.
+      far: () float32, metres: the value of empty space (tissue beyond the
+        band; the lumen is always stored).
+      layout: "pool" or "cells" (static).
+    """
+
+    origin: jax.Array
+    spacing: jax.Array
+    inv_spacing: jax.Array
+    table: jax.Array
+    data: jax.Array
+    far: jax.Array
+    layout: str = struct.field(pytree_node=False, default="pool")
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.data.size * self.data.dtype.itemsize + self.table.size * 4)
+
+    def _corners(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Corner samples (2, 2, 2) metres and cell fractions (3,) at p (3,)."""
+        hi = jnp.asarray([n * BRICK for n in self.table.shape], p.dtype) - 1e-3
+        u = jnp.clip((p - self.origin) * self.inv_spacing, 0.0, hi)
+        iu = jnp.floor(u).astype(jnp.int32)
+        f = u - iu
+        c = iu // BRICK
+        i = iu - c * BRICK
+        bid = self.table[c[0], c[1], c[2]]
+        if self.layout == "cells":
+            v = self.data[bid * BRICK**3 + (i[0] * BRICK + i[1]) * BRICK + i[2]]
+        else:
+            base = bid * APRON**3 + (i[0] * APRON + i[1]) * APRON + i[2]
+            v = self.data[base + _POOL_OFFSETS]
+        return v.astype(p.dtype).reshape(2, 2, 2), f
+
+    def distance(self, p: jax.Array) -> jax.Array:
+        """p: (3,) metres -> () metres, negative in the lumen (trilinear)."""
+        v, f = self._corners(p)
+        x = v[0] + (v[1] - v[0]) * f[0]
+        y = x[0] + (x[1] - x[0]) * f[1]
+        return y[0] + (y[1] - y[0]) * f[2]
+
+    def distance_and_gradient(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """p: (3,) metres -> (() metres, (3,) unitless gradient).
+
+        The trilinear interpolant's own gradient, from the same eight
+        corners (one read). It jumps slightly across cell faces; shading
+        that wants smooth normals takes ``central_gradient`` instead.
+        """
+        v, f = self._corners(p)
+        return _trilinear_with_gradient(v, f, self.inv_spacing)
+
+
+def _trilinear_with_gradient(v, f, inv_h):
+    """Trilinear value and gradient from corners v (2, 2, 2) and fractions f (3,).
+
+    Written out with products and sums: under vmap, einsum over these tiny
+    axes lowers to batched dot products, which XLA:CPU runs one by one.
+    """
+    # Along x, then y, then z, keeping the differences for the gradient.
+    x = v[0] + (v[1] - v[0]) * f[0]  # (2, 2)
+    dx = v[1] - v[0]
+    y = x[0] + (x[1] - x[0]) * f[1]  # (2,)
+    dxy = dx[0] + (dx[1] - dx[0]) * f[1]
+    dy = x[1] - x[0]
+    d = y[0] + (y[1] - y[0]) * f[2]
+    gx = dxy[0] + (dxy[1] - dxy[0]) * f[2]
+    gy = dy[0] + (dy[1] - dy[0]) * f[2]
+    gz = y[1] - y[0]
+    return d, jnp.stack([gx, gy, gz]) * inv_h
+
+
+def central_gradient(field, p: jax.Array, h: float) -> jax.Array:
+    """Gradient of ``field.distance`` at p (3,) metres by a tetrahedral difference.
+
+    Four lookups at p + h k for the corners k of a tetrahedron; continuous
+    in p for any trilinear field (unlike its own gradient), so it shades
+    without cell facets. h: metres, about the field's spacing.
+    Returns (3,), unitless.
+    """
+    k = jnp.array(
+        [[1.0, -1.0, -1.0], [-1.0, -1.0, 1.0], [-1.0, 1.0, -1.0], [1.0, 1.0, 1.0]], p.dtype
+    )
+    v = jnp.stack([field.distance(p + h * k[i]) for i in range(4)])
+    return jnp.sum(k * v[:, None], axis=0) / (4.0 * h)
+
+
+_POOL_OFFSETS = np.array(
+    [dx * APRON**2 + dy * APRON + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], np.int32
+)
+
+
+def _evaluate(distance, pts: np.ndarray, chunk: int) -> np.ndarray:
+    """distance at (n, 3) points, in fixed-size chunks (one trace per shape)."""
+    fn = jax.vmap(distance)
+    out = np.empty(len(pts), np.float32)
+    for s in range(0, len(pts), chunk):
+        block = pts[s:s + chunk]
+        pad = np.zeros((chunk, 3), np.float32)
+        pad[: len(block)] = block
+        out[s:s + len(block)] = np.asarray(fn(jnp.asarray(pad)))[: len(block)]
+    return out
+
+
+def bake_render_grid(
+    field,
+    lo,
+    hi,
+    spacing: float = 0.5e-3,
+    band: float = 1.5e-3,
+    dtype=jnp.float16,
+    layout: str = "pool",
+    chunk: int = 1 << 18,
+) -> RenderGrid:
+    """Sample any distance field into the renderer's brick grid.
+
+    Only the field's values are read (``field.distance``), never its storage,
+    so this works for the airway grid of any format and for analytic fields.
+    The camera needs the lumen and a thin band of tissue (for the wall's
+    normal and to catch steps that overshoot): bricks whose centre lies more
+    than ``band`` + half a brick diagonal outside the wall are dropped, which
+    keeps the grid small enough to stay in cache. Half precision stores
+    |d| < 16 mm to within 8 um (2**-11 relative), finer near the wall.
+
+    Args:
+      field: a field with ``distance(p)``, p (3,) metres -> () metres; it
+        must read more than ``band`` + half a brick diagonal wherever it is
+        clamped.
+      lo, hi: (3,) float, metres: box to cover.
+      spacing: sample spacing h, metres, > 0.
+      band: metres, >= 2 h: tissue kept outside the wall.
+      dtype: float16 or float32 storage.
+      layout: "pool" (9**3 samples a brick) or "cells" (8 corners a cell).
+      chunk: points per evaluation call.
+    Returns:
+      the grid.
+    """
+    if not spacing > 0:
+        raise ValueError(f"bake_render_grid spacing must be > 0 m, got {spacing}")
+    if not band >= 2 * spacing:
+        raise ValueError(
+            f"bake_render_grid band must be >= 2 * spacing = {2 * spacing} m, got {band}"
+        )
+    if layout not in ("pool", "cells"):
+        raise ValueError(f"bake_render_grid layout must be 'pool' or 'cells', got {layout!r}")
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    bs = BRICK * spacing
+    origin = lo - 0.5 * bs
+    shape = np.ceil((hi - origin) / bs).astype(int) + 1
+    # 1. Bricks that may hold the lumen or the band (the SDF is 1-Lipschitz).
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    centres = (origin + (idx + 0.5) * bs).astype(np.float32)
+    reach = band + 0.5 * np.sqrt(3.0) * bs
+    active = _evaluate(field.distance, centres, chunk) <= reach
+    coords = idx[active]
+    # 2. Their samples (with the apron).
+    local = np.stack(np.meshgrid(*[np.arange(APRON)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = (origin + (coords[:, None, :] * BRICK + local[None]) * spacing).reshape(-1, 3)
+    vals = _evaluate(field.distance, pts.astype(np.float32), chunk).reshape(-1, APRON, APRON, APRON)
+    far = float(max(2.0 * band, 4.0 * spacing))
+    vals = np.minimum(vals, far)
+    keep = vals.min(axis=(1, 2, 3)) <= band
+    coords, vals = coords[keep], vals[keep]
+    n = len(coords)
+    table = np.full(shape, n, np.int32)  # brick n: the empty brick
+    table[tuple(coords.T)] = np.arange(n, dtype=np.int32)
+    vals = np.concatenate([vals, np.full((1, APRON, APRON, APRON), far, np.float32)])
+    if layout == "cells":
+        corners = [
+            vals[:, dx:dx + BRICK, dy:dy + BRICK, dz:dz + BRICK]
+            for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)
+        ]
+        data = np.stack(corners, axis=-1).reshape(-1, 8)
+    else:
+        data = vals.reshape(-1)
+    return RenderGrid(
+        origin=jnp.asarray(origin, jnp.float32),
+        spacing=jnp.asarray(spacing, jnp.float32),
+        inv_spacing=jnp.asarray(1.0 / spacing, jnp.float32),
+        table=jnp.asarray(table),
+        data=jnp.asarray(data, dtype),
+        far=jnp.asarray(far, jnp.float32),
+        layout=layout,
+    )
+
+
+def render_grid_from_sdf(grid: SDFGrid, **kwargs) -> RenderGrid:
+    """``bake_render_grid`` of an airway ``SDFGrid`` over its whole box."""
+    lo, hi = grid.bounds
+    return bake_render_grid(GridField(grid), lo, hi, **kwargs)

@@ -1,0 +1,150 @@
+"""One endoscope frame: trace every pixel's ray, shade it, draw the overlay.
+
+``render`` is the function the env calls (under its own vmap over
+environments): one camera pose in, an RGB frame and a depth image out.
+Pixels are the edge here, so this is the one place that maps over rays;
+everything it maps is written for one pixel. Pure and jittable; the camera,
+shading and overlay configs are static (close over them or mark them
+static), the pose and the field are traced, and the frame is differentiable
+in the pose.
+
+This module must not import physics: the pose is the caller's business.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxbroncho.airways.sdf import SDFGrid
+from jaxbroncho.render.camera import CameraConfig, pixel_direction_camera, pixel_grid
+from jaxbroncho.render.field import GridField
+from jaxbroncho.render.overlay import (
+    OverlayConfig,
+    Polyline,
+    Segments2D,
+    line_coverage,
+    project_polyline,
+)
+from jaxbroncho.render.shade import ShadingConfig, shade
+from jaxbroncho.render.trace import Hit, trace_cone, trace_ray
+
+DEFAULT_SHADING = ShadingConfig()
+DEFAULT_OVERLAY = OverlayConfig()
+
+
+def as_field(field):
+    """An ``SDFGrid`` becomes a ``GridField``; render fields pass through."""
+    return GridField(field) if isinstance(field, SDFGrid) else field
+
+
+def start_depths(cfg: CameraConfig, field, position: jax.Array, rotation: jax.Array) -> jax.Array:
+    """Safe start depth of every pixel, from one cone per ``cone_tile`` tile.
+
+    Args: as ``trace_image``.
+    Returns:
+      (H, W) float, metres: z-depth from which each pixel's ray may start
+      (``near`` everywhere when ``cfg.cone_tile == 1``).
+    """
+    k = cfg.cone_tile
+    if k == 1:
+        return jnp.full(cfg.shape, cfg.near, jnp.float32)
+    spread = (0.5 * k * 2**0.5) / cfg.focal
+    ti, tj = jnp.meshgrid(
+        jnp.arange(cfg.height // k), jnp.arange(cfg.width // k), indexing="ij"
+    )
+
+    def cone(a, b):
+        centre = pixel_direction_camera(cfg, a * k + 0.5 * k - 0.5, b * k + 0.5 * k - 0.5)
+        return trace_cone(cfg, field, position, rotation @ centre, spread)
+
+    t = jax.vmap(cone)(ti.ravel(), tj.ravel()).reshape(cfg.height // k, cfg.width // k)
+    return jnp.repeat(jnp.repeat(t, k, axis=0), k, axis=1)
+
+
+def _pixel_hit(cfg, field, position, rotation, i, j, t_start):
+    direction = rotation @ pixel_direction_camera(cfg, i, j)
+    return trace_ray(cfg, field, position, direction, t_start), direction
+
+
+def trace_image(cfg: CameraConfig, field, position: jax.Array, rotation: jax.Array) -> Hit:
+    """Trace all pixels of one camera.
+
+    Args:
+      cfg: camera.
+      field: ``SDFGrid`` or a render field (``jaxbroncho.render.field``).
+      position: (3,) float, metres, world frame.
+      rotation: (3, 3) float, camera-to-world (column 2 = viewing direction).
+    Returns:
+      a ``Hit`` whose leaves have a leading (H, W) shape.
+    """
+    field = as_field(field)
+    ii, jj = pixel_grid(cfg)
+    t0 = start_depths(cfg, field, position, rotation)
+    hits, _ = jax.vmap(lambda i, j, t: _pixel_hit(cfg, field, position, rotation, i, j, t))(
+        ii.ravel(), jj.ravel(), t0.ravel()
+    )
+    return jax.tree.map(lambda x: x.reshape(cfg.shape + x.shape[1:]), hits)
+
+
+def render_depth(
+    cfg: CameraConfig, field, position: jax.Array, rotation: jax.Array
+) -> jax.Array:
+    """Depth image of one camera (no shading).
+
+    Args: as ``trace_image``.
+    Returns:
+      (H, W) float, metres: z-depth of the wall seen in each pixel; ``far``
+      where the ray leaves through the far plane (the far lumen).
+    """
+    return trace_image(cfg, field, position, rotation).t
+
+
+def render(
+    cfg: CameraConfig,
+    field,
+    position: jax.Array,
+    rotation: jax.Array,
+    shading: ShadingConfig = DEFAULT_SHADING,
+    centerline: Polyline | None = None,
+    overlay: OverlayConfig = DEFAULT_OVERLAY,
+) -> tuple[jax.Array, jax.Array]:
+    """Render one endoscope frame.
+
+    Args:
+      cfg: camera (static).
+      field: ``SDFGrid`` or a render field; ``pack_grid(grid)`` is the fast
+        one.
+      position: (3,) float, metres, world frame: the camera (robot tip).
+      rotation: (3, 3) float, camera-to-world; columns are the image's right,
+        the image's down and the viewing direction (see ``camera``).
+      shading: look of the frame (static).
+      centerline: optional polyline (``Polyline``, n points, metres, world
+        frame) drawn over the frame with a depth test; None draws nothing.
+      overlay: look of the centreline (static).
+    Returns:
+      rgb: (H, W, 3) float in [0, 1]; row 0 is the top of the image.
+      depth: (H, W) float, metres: z-depth; ``cfg.far`` where nothing is hit.
+    """
+    field = as_field(field)
+    segs: Segments2D | None = None
+    if centerline is not None:
+        segs = project_polyline(cfg, position, rotation, centerline)
+    color = jnp.asarray(overlay.color, jnp.float32)
+
+    def pixel(i, j, t0):
+        h, direction = _pixel_hit(cfg, field, position, rotation, i, j, t0)
+        scale = jnp.sqrt(jnp.sum(direction * direction))
+        rgb = shade(
+            shading, h.point, h.normal, direction / scale, h.t * scale, 1.0 / scale, h.hit
+        )
+        if segs is not None:
+            centre = jnp.stack([i, j]).astype(jnp.float32) + 0.5
+            cov = line_coverage(overlay, segs, centre, h.t)
+            rgb = rgb + (color - rgb) * cov
+        return rgb, h.t
+
+    ii, jj = pixel_grid(cfg)
+    t0 = start_depths(cfg, field, position, rotation)
+    rgb, depth = jax.vmap(pixel)(ii.ravel(), jj.ravel(), t0.ravel())
+    return rgb.reshape(cfg.shape + (3,)), depth.reshape(cfg.shape)

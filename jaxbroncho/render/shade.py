@@ -1,0 +1,199 @@
+"""Shading of one pixel: what the bronchoscope's sensor sees of a wall hit.
+
+The light source is a point at the optical centre (the light guides sit next
+to the lens), so the light and view directions coincide: irradiance falls
+off with the inverse square of the range, diffuse is Lambert on the wall's
+cosine, and the wet mucosa adds a Blinn-Phong highlight where the wall faces
+the lens. The albedo is a solid (world-space) procedural texture, so it
+sticks to the wall as the camera moves: pink mucosa with low-frequency
+blotches and thin dark-red vessel streaks (ridges of value noise). Then
+optical vignetting and a smooth tone curve to [0, 1]. Rays that miss the
+wall (the far lumen) are black.
+
+Everything here is per pixel and differentiable in the hit point, normal and
+range. This module knows nothing about the tracer or the airway layer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclasses.dataclass(frozen=True)
+class ShadingConfig:
+    """Look of the rendered bronchoscopy image (static: hashable).
+
+    Attributes:
+      exposure_distance: metres, > 0: a wall facing the lens at this range
+        renders at the tone curve's knee (radiance 1 before tone mapping);
+        radiance scales as (exposure_distance / range)**2.
+      diffuse: Lambert weight, >= 0.
+      specular: Blinn-Phong weight of the wet highlight, >= 0.
+      shininess: Blinn-Phong exponent, >= 1.
+      mucosa: RGB albedo of the mucosa, each in [0, 1].
+      mucosa_light: RGB albedo of the paler blotches, each in [0, 1].
+      vessel: RGB albedo of the vessels, each in [0, 1].
+      texture_scale: metres, > 0: size of the blotches (the vessel network is
+        three times finer).
+      vessel_width: in [0, 1): width of the vessel ridges (fraction of the
+        noise range; 0 turns vessels off).
+      vignetting: >= 0: exponent on the cosine of the off-axis angle (0 off).
+      gamma: display gamma, > 0 (1 keeps linear output).
+    """
+
+    exposure_distance: float = 8e-3
+    diffuse: float = 0.9
+    specular: float = 0.35
+    shininess: float = 32.0
+    mucosa: tuple[float, float, float] = (0.82, 0.40, 0.36)
+    mucosa_light: tuple[float, float, float] = (0.93, 0.64, 0.56)
+    vessel: tuple[float, float, float] = (0.50, 0.07, 0.08)
+    texture_scale: float = 4e-3
+    vessel_width: float = 0.08
+    vignetting: float = 2.0
+    gamma: float = 2.0
+
+    def __post_init__(self):
+        def check(name, ok, allowed):
+            if not ok:
+                raise ValueError(
+                    f"ShadingConfig.{name} must be {allowed}, got {getattr(self, name)!r}"
+                )
+
+        check("exposure_distance", self.exposure_distance > 0, "> 0 metres")
+        check("diffuse", self.diffuse >= 0, ">= 0")
+        check("specular", self.specular >= 0, ">= 0")
+        check("shininess", self.shininess >= 1, ">= 1")
+        for name in ("mucosa", "mucosa_light", "vessel"):
+            v = getattr(self, name)
+            check(name, len(v) == 3 and all(0.0 <= c <= 1.0 for c in v), "3 values in [0, 1]")
+        check("texture_scale", self.texture_scale > 0, "> 0 metres")
+        check("vessel_width", 0.0 <= self.vessel_width < 1.0, "in [0, 1)")
+        check("vignetting", self.vignetting >= 0, ">= 0")
+        check("gamma", self.gamma > 0, "> 0")
+
+
+# --------------------------------------------------------------------------
+# Procedural solid texture
+# --------------------------------------------------------------------------
+
+
+def _hash3(i: jax.Array) -> jax.Array:
+    """Integer lattice point (3,) int32 -> () float in [0, 1) (a 32-bit mix)."""
+    u = i.astype(jnp.uint32)
+    h = (
+        u[0] * jnp.uint32(0x8DA6B343) ^ u[1] * jnp.uint32(0xD8163841)
+        ^ u[2] * jnp.uint32(0xCB1AB31F)
+    )
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x7FEB352D)
+    h = h ^ (h >> 15)
+    h = h * jnp.uint32(0x846CA68B)
+    h = h ^ (h >> 16)
+    return (h >> 8).astype(jnp.float32) * (1.0 / (1 << 24))
+
+
+def value_noise(x: jax.Array) -> jax.Array:
+    """Smooth value noise at one point.
+
+    Args:
+      x: (3,) float, in lattice units (one random value per unit cell corner).
+    Returns:
+      () float in [0, 1]; C2 in ``x`` (quintic fade), so its gradient is
+      finite everywhere.
+    """
+    i = jnp.floor(x)
+    f = x - i
+    w = f * f * f * (f * (f * 6.0 - 15.0) + 10.0)
+    ii = i.astype(jnp.int32)
+    v = jnp.stack([
+        _hash3(ii + jnp.array([dx, dy, dz], jnp.int32))
+        for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)
+    ]).reshape(2, 2, 2)
+    a = v[0] + (v[1] - v[0]) * w[0]
+    b = a[0] + (a[1] - a[0]) * w[1]
+    return b[0] + (b[1] - b[0]) * w[2]
+
+
+def mucosa_albedo(cfg: ShadingConfig, point: jax.Array) -> jax.Array:
+    """Albedo of the airway wall at one world point.
+
+    Args:
+      cfg: shading.
+      point: (3,) float, metres, world frame (a point on the wall).
+    Returns:
+      (3,) float RGB albedo in [0, 1].
+    """
+    x = point / cfg.texture_scale
+    blotch = value_noise(x)
+    base = jnp.asarray(cfg.mucosa) + (jnp.asarray(cfg.mucosa_light) - jnp.asarray(cfg.mucosa)) * (
+        jnp.clip(1.6 * blotch - 0.3, 0.0, 1.0)
+    )
+    if cfg.vessel_width == 0.0:
+        return base
+    # Ridges of noise (where it crosses 1/2) cut the wall along thin curves:
+    # a branching network that reads as submucosal vessels.
+    n = value_noise(3.0 * x + 5.0) + 0.5 * (value_noise(6.1 * x + 11.0) - 0.5)
+    ridge = jnp.abs(2.0 * n - 1.0)
+    s = jnp.clip(1.0 - ridge / cfg.vessel_width, 0.0, 1.0)
+    # Fewer vessels where the blotch noise is pale (they come and go).
+    strength = (s * s) * jnp.clip(1.4 - 1.2 * blotch, 0.0, 1.0)
+    return base + (jnp.asarray(cfg.vessel) - base) * strength
+
+
+# --------------------------------------------------------------------------
+# Lighting
+# --------------------------------------------------------------------------
+
+
+def shade(
+    cfg: ShadingConfig,
+    point: jax.Array,
+    normal: jax.Array,
+    view: jax.Array,
+    range_: jax.Array,
+    cos_axis: jax.Array,
+    hit: jax.Array,
+) -> jax.Array:
+    """Colour of one pixel.
+
+    Args:
+      cfg: shading.
+      point: (3,) float, metres, world frame: the wall point seen.
+      normal: (3,) float, unit, facing the lumen.
+      view: (3,) float, unit: direction from the camera to the point.
+      range_: () float, metres: distance from the camera (and the light).
+      cos_axis: () float: cosine of the pixel ray's angle to the optical
+        axis (for vignetting).
+      hit: () bool: false for the far lumen (black).
+    Returns:
+      (3,) float RGB in [0, 1].
+    """
+    albedo = mucosa_albedo(cfg, point)
+    cos_l = jnp.clip(-jnp.sum(normal * view), 0.0, 1.0)  # light = view direction
+    spec = _power(cos_l, cfg.shininess)  # half vector = light = view
+    irradiance = jnp.square(cfg.exposure_distance / jnp.maximum(range_, 1e-4))
+    radiance = irradiance * (cfg.diffuse * cos_l * albedo + cfg.specular * spec)
+    radiance = radiance * _power(cos_axis, cfg.vignetting)
+    # Soft-knee tone curve: linear for dim walls, saturating smoothly (and
+    # differentiably) for walls touching the lens.
+    tone = 1.0 - jnp.exp(-radiance)
+    # The floor keeps the gamma curve's slope finite at black.
+    rgb = _power(jnp.maximum(tone, 1e-6), 1.0 / cfg.gamma)
+    return jnp.where(hit, rgb, 0.0)
+
+
+def _power(x: jax.Array, e: float) -> jax.Array:
+    """x ** e for a static exponent, by multiplications or sqrt where it can.
+
+    A general pow is an exp and a log per element; the usual exponents here
+    (integers, 1/2) cost a few multiplications.
+    """
+    if float(e).is_integer():
+        return jax.lax.integer_pow(x, int(e))
+    if float(2 * e).is_integer():
+        return jax.lax.integer_pow(jnp.sqrt(x), int(2 * e))
+    return x**e
