@@ -14,20 +14,25 @@ Two forms share one definition:
   radius ``k`` belongs to the branch being added, which rounds every junction
   and carina without seams or gaps. Near the axis of a tube the radial
   distance is replaced by a quadratic (C1) so the field has bounded curvature
-  everywhere inside the lumen; within half a radius of the wall it is the
-  exact distance (unit gradient).
-* ``SDFGrid``: the same field baked on a sparse grid of bricks (8 cells a side,
-  stored with a one-sample apron so trilinear interpolation never straddles
-  bricks) covering the lumen and a band outside the wall. Lookup
-  (``grid_distance``) is a table gather plus eight pool gathers: jittable,
-  vmappable and differentiable in the query point. Imported meshes and
-  generated trees bake to the same structure and cost the same to query.
+  everywhere inside the lumen; farther than ``core`` (0.5 mm, or 0.6 of a
+  thin tube's radius) from the axis it is the exact distance (unit gradient).
+* ``SDFGrid``: the same field baked on a two-level sparse grid of bricks
+  (8 cells a side, stored with a one-sample apron so trilinear interpolation
+  never straddles bricks): fine bricks (default 0.25 mm) in the lumen and a
+  thin shell outside the wall, coarse ones (twice the spacing) in the rest of
+  the band, nothing elsewhere. Outside the wall the blend radius widens (see
+  ``smooth_union``), so ridges between branches stay smooth enough for the
+  coarse level. Lookup (``grid_distance``) is two table gathers plus eight
+  pool gathers: jittable, vmappable and differentiable in the query point.
+  Imported meshes and generated trees bake to the same structure and cost the
+  same to query.
 
 This module knows nothing about robots, cameras or RL.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -46,9 +51,10 @@ class Capsules:
     Attributes:
       a, b: (nb, ns, 3) float, metres: segment start and end points.
       ra, rb: (nb, ns) float, metres: radius at ``a`` and ``b``.
-      k: (nb,) float, metres: smooth-union blend radius of each branch.
-      core: float, fraction of the local radius inside which the radial
-        distance is smoothed (0 < core < 1).
+      k: (nb,) float, metres: smooth-union blend radius of each branch at the wall.
+      core: metres: radius of the quadratic core around each axis (at most 0.6
+        of the local radius); the field is the exact distance farther out.
+      k_out: metres: blend radius used away from the wall (see ``smooth_union``).
     """
 
     a: jax.Array
@@ -56,7 +62,8 @@ class Capsules:
     ra: jax.Array
     rb: jax.Array
     k: jax.Array
-    core: float = struct.field(pytree_node=False, default=0.5)
+    core: float = struct.field(pytree_node=False, default=0.5e-3)
+    k_out: float = struct.field(pytree_node=False, default=1.5e-3)
 
 
 def _segment_distance(p, a, b, ra, rb, core, xp=jnp):
@@ -67,7 +74,7 @@ def _segment_distance(p, a, b, ra, rb, core, xp=jnp):
     q = a + t[..., None] * ab
     rho2 = xp.sum((p - q) ** 2, axis=-1)
     r = ra + t * (rb - ra)
-    delta = core * r
+    delta = xp.minimum(core, 0.6 * r)
     # Quadratic core: C1 at rho = delta, finite curvature on the axis, and no
     # sqrt of zero (safe gradients).
     inner = (rho2 + delta * delta) / (2.0 * delta)
@@ -80,6 +87,21 @@ def smooth_min(a, b, k, xp=jnp):
     """Polynomial smooth minimum; exactly ``min(a, b)`` when ``|a-b| >= k``."""
     h = xp.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
     return b + (a - b) * h - k * h * (1.0 - h)
+
+
+def smooth_union(a, b, k, k_out, xp=jnp):
+    """Smooth union of two fields whose blend radius widens away from the wall.
+
+    At the wall and inside the lumen the blend radius is ``k`` (it shapes the
+    junctions); from 0.5 mm to 1.5 mm outside it grows smoothly to ``k_out``,
+    so ridges between unrelated branches in the tissue are rounded too (their
+    field has bounded curvature and interpolates well on a coarse grid).
+    """
+    m = 0.5 * (a + b)
+    w = xp.clip((m - 0.5e-3) / 1.0e-3, 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)
+    kk = xp.maximum(k, k + (k_out - k) * w)
+    return smooth_min(a, b, kk, xp)
 
 
 def branch_distance(p, a, b, ra, rb, core, xp=jnp):
@@ -107,23 +129,32 @@ def analytic_distance(caps: Capsules, p: jax.Array, far: float = 0.02) -> jax.Ar
     def body(acc, x):
         a, b, ra, rb, k = x
         d = branch_distance(p, a, b, ra, rb, caps.core)
-        return smooth_min(acc, d, k), None
+        return smooth_union(acc, d, k, caps.k_out), None
 
-    acc, _ = jax.lax.scan(body, jnp.asarray(far, p.dtype), (caps.a, caps.b, caps.ra, caps.rb, caps.k))
+    acc, _ = jax.lax.scan(
+        body, jnp.asarray(far, p.dtype), (caps.a, caps.b, caps.ra, caps.rb, caps.k)
+    )
     return jnp.minimum(acc, far)
 
 
 @struct.dataclass
 class SDFGrid:
-    """Sparse brick grid of the SDF (see module docstring).
+    """Two-level sparse brick grid of the SDF.
+
+    The box is tiled by coarse bricks of 8 cells at spacing ``2 h``. A coarse
+    brick is empty (reads ``far``), stored at ``2 h``, or refined into 2x2x2
+    fine bricks at spacing ``h``; the lumen and a thin shell outside the wall
+    are always refined, the rest of the band is coarse. Every brick stores
+    9**3 samples (a one-sample apron), so a trilinear cell never straddles
+    bricks.
 
     Attributes:
-      origin: (3,) float, metres: world position of grid sample (0, 0, 0).
-      spacing: () float, metres: sample spacing h.
-      table: (nx, ny, nz) int32: brick id of each brick cell, -1 where empty
-        (empty bricks read as ``far``).
-      pool: (nbricks * 9**3,) float, metres: brick samples, C order
-        (brick, i, j, k).
+      origin: (3,) float, metres: world position of coarse sample (0, 0, 0).
+      spacing: () float, metres: the fine spacing h (coarse is 2 h).
+      table: (nx, ny, nz) int32: per coarse brick, a pool brick id (>= 0),
+        -1 if empty, or -2 - j for refined brick j of ``subtable``.
+      subtable: (nref, 2, 2, 2) int32: pool brick ids of refined bricks.
+      pool: (nbricks * 9**3,) float, metres: samples, C order (brick, i, j, k).
       far: () float, metres: value outside the baked band.
       band: () float, metres: the field is accurate where it is below ``band``.
     """
@@ -131,36 +162,51 @@ class SDFGrid:
     origin: jax.Array
     spacing: jax.Array
     table: jax.Array
+    subtable: jax.Array
     pool: jax.Array
     far: jax.Array
     band: jax.Array
 
     @property
     def nbytes(self) -> int:
-        return int(self.pool.size * self.pool.dtype.itemsize + self.table.size * 4)
+        return int(
+            self.pool.size * self.pool.dtype.itemsize + (self.table.size + self.subtable.size) * 4
+        )
+
+    @property
+    def num_bricks(self) -> int:
+        return int(self.pool.size // APRON**3)
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) world-space corners of the grid box, metres."""
         lo = np.asarray(self.origin, np.float64)
-        hi = lo + np.asarray(self.table.shape) * BRICK * float(self.spacing)
+        hi = lo + np.asarray(self.table.shape) * BRICK * 2 * float(self.spacing)
         return lo, hi
 
 
 def _corners(grid: SDFGrid, p: jax.Array):
-    """Corner values (2, 2, 2), fractional offsets (3,) and brick id at ``p``."""
+    """Corner values (2, 2, 2), fractions (3,), local spacing and validity at ``p``."""
     nb = jnp.asarray(grid.table.shape)
-    u = (p - grid.origin) / grid.spacing
-    u = jnp.clip(u, 0.0, nb * BRICK - 1e-3)
+    hc = 2.0 * grid.spacing
+    u = jnp.clip((p - grid.origin) / hc, 0.0, nb * BRICK - 1e-3)
     c = jnp.clip(jnp.floor(u / BRICK).astype(jnp.int32), 0, nb - 1)
-    local = u - c * BRICK
+    local = u - c * BRICK  # coarse cells within the brick, [0, 8)
+    entry = grid.table[c[0], c[1], c[2]]
+    refined = entry <= -2
+    half = jnp.clip(jnp.floor(local / (BRICK // 2)).astype(jnp.int32), 0, 1)
+    fine_id = grid.subtable[jnp.maximum(-2 - entry, 0), half[0], half[1], half[2]]
+    bid = jnp.where(refined, fine_id, entry)
+    local = jnp.where(refined, (local - half * (BRICK // 2)) * 2.0, local)
     i = jnp.clip(jnp.floor(local).astype(jnp.int32), 0, BRICK - 1)
     f = local - i
-    bid = grid.table[c[0], c[1], c[2]]
     base = jnp.maximum(bid, 0) * APRON**3 + i[0] * APRON**2 + i[1] * APRON + i[2]
-    off = jnp.array([dx * APRON**2 + dy * APRON + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+    off = jnp.array(
+        [dx * APRON**2 + dy * APRON + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+    )
     v = grid.pool[base + off].astype(p.dtype).reshape(2, 2, 2)
-    return v, f.astype(p.dtype), bid
+    h = jnp.where(refined, grid.spacing, hc).astype(p.dtype)
+    return v, f.astype(p.dtype), h, bid >= 0
 
 
 def grid_distance(grid: SDFGrid, p: jax.Array) -> jax.Array:
@@ -172,11 +218,11 @@ def grid_distance(grid: SDFGrid, p: jax.Array) -> jax.Array:
     Returns:
       () float, metres; negative inside the lumen, ``far`` outside the band.
     """
-    v, f, bid = _corners(grid, p)
+    v, f, _, valid = _corners(grid, p)
     x = v[0] * (1 - f[0]) + v[1] * f[0]
     y = x[0] * (1 - f[1]) + x[1] * f[1]
     d = y[0] * (1 - f[2]) + y[1] * f[2]
-    return jnp.where(bid >= 0, d, grid.far.astype(p.dtype))
+    return jnp.where(valid, d, grid.far.astype(p.dtype))
 
 
 def grid_distance_and_gradient(grid: SDFGrid, p: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -190,16 +236,15 @@ def grid_distance_and_gradient(grid: SDFGrid, p: jax.Array) -> tuple[jax.Array, 
       g: (3,) float, dimensionless (about unit length near the wall; zero
         outside the band).
     """
-    v, f, bid = _corners(grid, p)
-    w0 = jnp.stack([1 - f, f], axis=0)  # (2, 3): weights per axis
+    v, f, h, valid = _corners(grid, p)
+    w = jnp.stack([1 - f, f], axis=0)  # (2, 3): weights per axis
     dw = jnp.array([-1.0, 1.0], p.dtype)
-    d = jnp.einsum("ijk,i,j,k->", v, w0[:, 0], w0[:, 1], w0[:, 2])
-    gx = jnp.einsum("ijk,i,j,k->", v, dw, w0[:, 1], w0[:, 2])
-    gy = jnp.einsum("ijk,i,j,k->", v, w0[:, 0], dw, w0[:, 2])
-    gz = jnp.einsum("ijk,i,j,k->", v, w0[:, 0], w0[:, 1], dw)
-    g = jnp.stack([gx, gy, gz]) / grid.spacing.astype(p.dtype)
-    inside = bid >= 0
-    return jnp.where(inside, d, grid.far.astype(p.dtype)), jnp.where(inside, g, 0.0)
+    d = jnp.einsum("ijk,i,j,k->", v, w[:, 0], w[:, 1], w[:, 2])
+    gx = jnp.einsum("ijk,i,j,k->", v, dw, w[:, 1], w[:, 2])
+    gy = jnp.einsum("ijk,i,j,k->", v, w[:, 0], dw, w[:, 2])
+    gz = jnp.einsum("ijk,i,j,k->", v, w[:, 0], w[:, 1], dw)
+    g = jnp.stack([gx, gy, gz]) / h
+    return jnp.where(valid, d, grid.far.astype(p.dtype)), jnp.where(valid, g, 0.0)
 
 
 # --------------------------------------------------------------------------
@@ -207,43 +252,82 @@ def grid_distance_and_gradient(grid: SDFGrid, p: jax.Array) -> tuple[jax.Array, 
 # --------------------------------------------------------------------------
 
 
-def grid_layout(lo: np.ndarray, hi: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Origin (3,) and brick-table shape (3,) for a box, with one empty brick margin."""
-    bs = BRICK * spacing
-    origin = np.floor(lo / bs) * bs - bs
-    shape = np.ceil((hi - origin) / bs).astype(int) + 1
-    return origin, shape
-
-
 def estimate_grid_bytes(caps: Capsules, spacing: float, band: float) -> int:
     """Upper bound of the grid's memory, from capsule bounding boxes (bytes)."""
-    bs = BRICK * spacing
+    bs = BRICK * 2 * spacing
     a, b = np.asarray(caps.a), np.asarray(caps.b)
     r = np.maximum(np.asarray(caps.ra), np.asarray(caps.rb))
     lo = np.minimum(a, b) - (r + band)[..., None]
     hi = np.maximum(a, b) + (r + band)[..., None]
-    n = np.prod(np.ceil((hi - lo) / bs) + 1, axis=-1).sum()
-    return int(n * APRON**3 * 4)
+    coarse = np.prod(np.ceil((hi - lo) / bs) + 1, axis=-1).sum()
+    lo = np.minimum(a, b) - (r + FINE_SHELL + bs)[..., None]
+    hi = np.maximum(a, b) + (r + FINE_SHELL + bs)[..., None]
+    fine = 8 * np.prod(np.ceil((hi - lo) / bs) + 1, axis=-1).sum()
+    return int(min(coarse + fine, coarse * 9) * APRON**3 * 4)
+
+
+FINE_SHELL = 1.5e-3  # metres outside the wall that are always refined
+
+
+def _box_ids(table, lo_idx, hi_idx):
+    return table[lo_idx[0] : hi_idx[0], lo_idx[1] : hi_idx[1], lo_idx[2] : hi_idx[2]].ravel()
+
+
+@functools.partial(jax.jit, static_argnames=("core", "k_out"))
+def _fold_kernel(acc, org, h, local, a, b, ra, rb, k, core, k_out):
+    pts = org[:, None, :] + local[None] * h[:, None, None]
+    d = branch_distance(pts, a, b, ra, rb, core)
+    return smooth_union(acc, d, k, k_out)
+
+
+def _fold_bricks(acc, org, h, local, a, b, ra, rb, k, core, k_out):
+    """One branch's smooth-union update of some bricks' samples (jitted, float64-free).
+
+    Rows are padded to a power of two so a bake compiles a handful of shapes.
+    """
+    n = acc.shape[0]
+    m = 1 << max(int(n - 1).bit_length(), 4)
+    pad = m - n
+    f32 = np.float32
+    out = _fold_kernel(
+        np.pad(acc, ((0, pad), (0, 0)), constant_values=1.0).astype(f32),
+        np.pad(org, ((0, pad), (0, 0))).astype(f32),
+        np.pad(h, (0, pad), constant_values=1.0).astype(f32),
+        local.astype(f32),
+        a.astype(f32),
+        b.astype(f32),
+        ra.astype(f32),
+        rb.astype(f32),
+        f32(k),
+        core=float(core),
+        k_out=float(k_out),
+    )
+    return np.asarray(out)[:n]
 
 
 def bake_capsules(
-    caps: Capsules, spacing: float = 0.25e-3, band: float = 5e-3, far: float | None = None,
+    caps: Capsules,
+    spacing: float = 0.25e-3,
+    band: float = 5e-3,
+    far: float | None = None,
     dtype=np.float32,
 ) -> SDFGrid:
-    """Bake the analytic SDF of ``caps`` to a sparse brick grid.
+    """Bake the analytic SDF of ``caps`` to a two-level sparse brick grid.
 
-    Bricks are kept where any of their samples may lie within ``band`` outside
-    the wall (all of the lumen is kept). Each branch then updates the samples
-    of the bricks near it, in branch order, with the same smooth-min fold as
-    ``analytic_distance``; bricks farther than ``band + 3 k`` from a branch
-    cannot change the fold where the result is below ``band``, so the grid
-    matches the analytic field there up to interpolation error.
+    Coarse bricks (spacing ``2 * spacing``) are kept where any sample may lie
+    within ``band`` outside the wall; those that may reach the lumen or the
+    shell ``FINE_SHELL`` outside it are refined to ``spacing``. Each branch
+    then updates the samples of the bricks near it, in branch order, with the
+    same smooth-union fold as ``analytic_distance``; bricks farther than
+    ``band + 3 k`` from a branch cannot change the fold where the result is
+    below ``band``, so the grid matches the analytic field there up to
+    interpolation error.
 
     Args:
       caps: capsule set; arrays in metres.
-      spacing: sample spacing h, metres.
+      spacing: fine sample spacing h, metres.
       band: accurate band outside the wall, metres.
-      far: clamp value (default ``band + 4 * spacing`` rounded up), metres.
+      far: clamp value (default ``band + 8 * spacing``), metres.
       dtype: storage dtype of the pool.
     Returns:
       the grid.
@@ -253,63 +337,101 @@ def bake_capsules(
     ra = np.asarray(caps.ra, np.float64)
     rb = np.asarray(caps.rb, np.float64)
     k = np.asarray(caps.k, np.float64)
-    core = caps.core
-    far = float(far) if far is not None else band + 4 * spacing
+    core, k_out = caps.core, caps.k_out
+    far = float(far) if far is not None else band + 8 * spacing
     if far <= band:
         raise ValueError(f"far ({far}) must exceed band ({band})")
-    bs = BRICK * spacing
+    hc = 2.0 * spacing
+    bs = BRICK * hc
     rmax = np.maximum(ra, rb)
-    seg_lo = np.minimum(a, b) - rmax[..., None]
-    seg_hi = np.maximum(a, b) + rmax[..., None]
-    lo = seg_lo.reshape(-1, 3).min(0) - band - 2 * bs
-    hi = seg_hi.reshape(-1, 3).max(0) + band + 2 * bs
-    origin, shape = grid_layout(lo, hi, spacing)
+    seg_lo = (np.minimum(a, b) - rmax[..., None]).min(1)
+    seg_hi = (np.maximum(a, b) + rmax[..., None]).max(1)
+    lo = seg_lo.min(0) - band - 2 * bs
+    hi = seg_hi.max(0) + band + 2 * bs
+    origin = np.floor(lo / bs) * bs - bs
+    shape = np.ceil((hi - origin) / bs).astype(int) + 1
     half_diag = math.sqrt(3) * 0.5 * bs
-    kmax = float(k.max())
+    kmax = max(float(k.max()), k_out)
 
-    # 1. Active bricks: hard-min distance at the brick centre small enough.
-    active = np.zeros(shape, bool)
+    def box(i, reach):
+        blo = np.maximum(np.floor((seg_lo[i] - reach - origin) / bs).astype(int), 0)
+        bhi = np.minimum(np.ceil((seg_hi[i] + reach - origin) / bs).astype(int), shape)
+        return blo, bhi
+
+    # 1. Classify coarse bricks by the hard-min distance at their centres
+    #    (1-Lipschitz, and the smooth union lies within kmax / 4 below it).
+    dmin = np.full(shape, np.inf)
     for i in range(a.shape[0]):
-        reach = band + half_diag + kmax
-        blo = np.maximum(np.floor((seg_lo[i].min(0) - reach - origin) / bs).astype(int), 0)
-        bhi = np.minimum(np.ceil((seg_hi[i].max(0) + reach - origin) / bs).astype(int), shape)
+        blo, bhi = box(i, band + half_diag + kmax)
+        sub = dmin[blo[0] : bhi[0], blo[1] : bhi[1], blo[2] : bhi[2]]
         idx = np.stack(
-            np.meshgrid(*[np.arange(l0, h0) for l0, h0 in zip(blo, bhi, strict=True)], indexing="ij"), -1
-        ).reshape(-1, 3)
+            np.meshgrid(
+                *[np.arange(l0, h0) for l0, h0 in zip(blo, bhi, strict=True)], indexing="ij"
+            ),
+            -1,
+        )
         centres = origin + (idx + 0.5) * bs
         d = branch_distance(centres, a[i], b[i], ra[i], rb[i], core, np)
-        hit = idx[d <= reach]
-        active[hit[:, 0], hit[:, 1], hit[:, 2]] = True
+        np.minimum(sub, d, out=sub)
+    active = dmin <= band + half_diag + kmax
+    refined = dmin <= FINE_SHELL + half_diag + kmax
 
+    coarse_cells = np.argwhere(active & ~refined)
+    ref_cells = np.argwhere(refined)
+    n_coarse, n_ref = len(coarse_cells), len(ref_cells)
     table = -np.ones(shape, np.int32)
-    coords = np.argwhere(active)
-    table[active] = np.arange(len(coords), dtype=np.int32)
+    table[tuple(coarse_cells.T)] = np.arange(n_coarse, dtype=np.int32)
+    table[tuple(ref_cells.T)] = -2 - np.arange(n_ref, dtype=np.int32)
+    octs = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
+    subtable = (
+        (n_coarse + 8 * np.arange(n_ref, dtype=np.int32)[:, None] + np.arange(8))
+        .reshape(n_ref, 2, 2, 2)
+        .astype(np.int32)
+    )
+    # World origin and spacing of every pool brick.
+    brick_org = np.concatenate(
+        [
+            origin + coarse_cells * bs,
+            (origin + ref_cells[:, None] * bs + octs[None] * (bs / 2)).reshape(-1, 3),
+        ]
+    )
+    brick_h = np.concatenate([np.full(n_coarse, hc), np.full(8 * n_ref, spacing)])
     local = np.stack(np.meshgrid(*[np.arange(APRON)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    acc = np.full((len(coords), APRON**3), far, np.float64)
+    acc = np.full((len(brick_h), APRON**3), far, np.float32)
 
     # 2. Fold branches in order over the bricks within reach of each.
     for i in range(a.shape[0]):
-        reach = band + 3.0 * k[i] + half_diag
-        blo = np.maximum(np.floor((seg_lo[i].min(0) - reach - origin) / bs).astype(int), 0)
-        bhi = np.minimum(np.ceil((seg_hi[i].max(0) + reach - origin) / bs).astype(int), shape)
-        ids = table[blo[0]:bhi[0], blo[1]:bhi[1], blo[2]:bhi[2]].ravel()
-        ids = ids[ids >= 0]
+        reach = band + 3.0 * max(k[i], k_out) + half_diag
+        blo, bhi = box(i, reach)
+        ent = _box_ids(table, blo, bhi)
+        ids = np.concatenate([ent[ent >= 0], subtable[-2 - ent[ent <= -2]].ravel()])
         if ids.size == 0:
             continue
-        centres = origin + (coords[ids] + 0.5) * bs
+        centres = brick_org[ids] + 0.5 * BRICK * brick_h[ids, None]
         dc = branch_distance(centres, a[i], b[i], ra[i], rb[i], core, np)
         ids = ids[dc <= reach]
         if ids.size == 0:
             continue
-        pts = origin + (coords[ids][:, None, :] * BRICK + local[None]) * spacing
-        d = branch_distance(pts, a[i], b[i], ra[i], rb[i], core, np)
-        acc[ids] = smooth_min(acc[ids], d, k[i], np)
+        acc[ids] = _fold_bricks(
+            acc[ids],
+            brick_org[ids],
+            brick_h[ids],
+            local,
+            a[i],
+            b[i],
+            ra[i],
+            rb[i],
+            k[i],
+            core,
+            k_out,
+        )
 
     pool = np.minimum(acc, far).astype(dtype).ravel()
     return SDFGrid(
         origin=jnp.asarray(origin, jnp.float32),
         spacing=jnp.asarray(spacing, jnp.float32),
         table=jnp.asarray(table),
+        subtable=jnp.asarray(subtable),
         pool=jnp.asarray(pool),
         far=jnp.asarray(far, jnp.float32),
         band=jnp.asarray(band, jnp.float32),

@@ -1,0 +1,140 @@
+"""The airway model every later layer reads: tree, capsules, baked SDF, tasks.
+
+``build_airway(config)`` grows the tree, checks the grid fits in memory,
+bakes the SDF (cached on disk, keyed by the config) and returns one
+immutable ``Airway``. Knows nothing of robots, cameras or RL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxbroncho.airways import sdf as sdf_lib
+from jaxbroncho.airways import tasks as tasks_lib
+from jaxbroncho.airways.config import AirwayConfig, get_case
+from jaxbroncho.airways.generator import generate_tree
+from jaxbroncho.airways.tree import AirwayTree
+
+CACHE_VERSION = 1
+MIN_BLEND = 0.5e-3  # metres; keeps the grid's interpolation error small at junctions
+MAX_BLEND = 3.0e-3
+
+
+@struct.dataclass
+class Airway:
+    """One anatomy, ready for simulation.
+
+    Attributes:
+      tree: the branches (see ``AirwayTree``).
+      caps: the capsule set of the analytic SDF.
+      grid: the baked SDF grid (negative in the lumen, metres).
+      entry: (3,) float, metres: the insertion point (top of the trachea).
+      entry_dir: (3,) float: unit insertion direction (down the trachea).
+      config: the config it was built from (static).
+      stats: growth statistics (static).
+    """
+
+    tree: AirwayTree
+    caps: sdf_lib.Capsules
+    grid: sdf_lib.SDFGrid
+    entry: jax.Array
+    entry_dir: jax.Array
+    config: AirwayConfig = struct.field(pytree_node=False)
+    stats: dict = struct.field(pytree_node=False, default_factory=dict)
+
+    def task(self, name: str) -> tasks_lib.ReferencePath:
+        """The reference path of a named task ('UL5', 'UR5', 'LL5' or 'LOBE:GEN[:RULE]')."""
+        spec = tasks_lib.task_spec(name)
+        return tasks_lib.reference_path(self.tree, tasks_lib.select_target(self.tree, spec))
+
+    def mesh(self, factor: int = 2):
+        """The lumen surface as a watertight ``trimesh.Trimesh`` (see ``mesh.py``)."""
+        from jaxbroncho.airways.mesh import grid_mesh
+
+        return grid_mesh(self.grid, factor)
+
+
+def tree_capsules(tree: AirwayTree, blend: float) -> sdf_lib.Capsules:
+    """Capsule segments of every branch, with blend radius ``blend * r`` (clipped)."""
+    pts, rad = np.asarray(tree.points), np.asarray(tree.radius)
+    k = np.clip(blend * rad[:, 0], MIN_BLEND, MAX_BLEND)
+    return sdf_lib.Capsules(
+        a=jnp.asarray(pts[:, :-1]),
+        b=jnp.asarray(pts[:, 1:]),
+        ra=jnp.asarray(rad[:, :-1]),
+        rb=jnp.asarray(rad[:, 1:]),
+        k=jnp.asarray(k, jnp.float32),
+    )
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("JAXBRONCHO_CACHE", os.path.join(Path.home(), ".cache", "jaxbroncho"))
+    return Path(root) / "airways"
+
+
+def _cache_key(cfg: AirwayConfig) -> str:
+    blob = json.dumps({"v": CACHE_VERSION, **dataclasses.asdict(cfg)}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def _load_grid(path: Path) -> sdf_lib.SDFGrid | None:
+    try:
+        with np.load(path) as z:
+            return sdf_lib.SDFGrid(**{k: jnp.asarray(z[k]) for k in z.files})
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _save_grid(path: Path, grid: sdf_lib.SDFGrid) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **{f.name: np.asarray(getattr(grid, f.name)) for f in dataclasses.fields(grid)})
+    os.replace(tmp, path)  # atomic: a killed bake never leaves a broken cache
+
+
+def build_airway(config: AirwayConfig | str = "default", cache: bool = True) -> Airway:
+    """Grow, bake and assemble one anatomy.
+
+    Args:
+      config: an ``AirwayConfig`` or the name of a case ('default', 'case1'...).
+      cache: reuse (and store) the baked grid in ``$JAXBRONCHO_CACHE``.
+    Raises:
+      ValueError: for an unknown case or a grid that would exceed
+        ``config.max_grid_bytes``.
+    """
+    cfg = get_case(config) if isinstance(config, str) else config
+    tree, stats = generate_tree(cfg)
+    caps = tree_capsules(tree, cfg.blend)
+    est = sdf_lib.estimate_grid_bytes(caps, cfg.grid_spacing, cfg.grid_band)
+    if est > cfg.max_grid_bytes:
+        raise ValueError(
+            f"AirwayConfig.grid_spacing = {cfg.grid_spacing} m would need up to {est / 2**30:.2f} "
+            f"GiB for the SDF grid, over max_grid_bytes = {cfg.max_grid_bytes / 2**30:.2f} GiB; "
+            "use a coarser grid_spacing, a narrower grid_band or a lower max_generation"
+        )
+    path = cache_dir() / f"{cfg.name}-{_cache_key(cfg)}.npz"
+    grid = _load_grid(path) if cache else None
+    if grid is None:
+        grid = sdf_lib.bake_capsules(caps, spacing=cfg.grid_spacing, band=cfg.grid_band)
+        if cache:
+            _save_grid(path, grid)
+    trachea = np.asarray(tree.points[0])
+    axis = trachea[-1] - trachea[0]
+    return Airway(
+        tree=tree,
+        caps=caps,
+        grid=grid,
+        entry=jnp.asarray(trachea[0], jnp.float32),
+        entry_dir=jnp.asarray(axis / np.linalg.norm(axis), jnp.float32),
+        config=cfg,
+        stats=stats,
+    )

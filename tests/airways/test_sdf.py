@@ -1,0 +1,100 @@
+"""SDF sign, accuracy (analytic vs exact tube distance, grid vs analytic), gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbroncho.airways import (
+    Capsules,
+    analytic_distance,
+    bake_capsules,
+    grid_distance,
+    grid_distance_and_gradient,
+)
+from jaxbroncho.airways.checks import grid_error_samples, grid_max_error
+
+
+def straight_tube(radius=4e-3, length=40e-3):
+    return Capsules(
+        a=jnp.array([[[0.0, 0.0, 0.0]]]),
+        b=jnp.array([[[0.0, 0.0, -length]]]),
+        ra=jnp.array([[radius]]),
+        rb=jnp.array([[radius]]),
+        k=jnp.array([1e-3]),
+    )
+
+
+def test_sign_convention_and_exact_tube_distance():
+    caps = straight_tube()
+    f = jax.vmap(lambda p: analytic_distance(caps, p))
+    rho = np.array([0.0, 1.0, 2.0, 3.5, 4.0, 5.0, 7.0]) * 1e-3
+    p = np.stack([rho, np.zeros_like(rho), np.full_like(rho, -20e-3)], 1)
+    d = np.asarray(f(jnp.asarray(p)))
+    assert d[0] < 0 and d[4] == pytest.approx(0.0, abs=1e-7) and d[-1] > 0
+    # Exact distance (rho - r) outside the 0.5 mm core.
+    np.testing.assert_allclose(d[1:], rho[1:] - 4e-3, atol=1e-7)
+
+
+def test_grid_matches_analytic_on_a_tree(small_airway):
+    err = grid_max_error(small_airway, n=40_000, within=float(small_airway.grid.band))
+    assert err <= 0.05e-3
+
+
+def test_gradient_unit_near_wall_under_jit_and_vmap(small_airway):
+    grid = small_airway.grid
+    p = jnp.asarray(grid_error_samples(small_airway.tree, 4000, 1e-3, seed=3))
+    d, g = jax.jit(jax.vmap(lambda q: grid_distance_and_gradient(grid, q)))(p)
+    d0 = jax.jit(jax.vmap(lambda q: grid_distance(grid, q)))(p)
+    np.testing.assert_allclose(d, d0, atol=1e-9)
+    near = np.abs(np.asarray(d)) < 0.3e-3
+    norm = np.linalg.norm(np.asarray(g), axis=1)[near]
+    assert near.sum() > 100
+    assert np.all(np.isfinite(norm))
+    # Unit length along the walls; the smooth union lowers it where branches
+    # blend at junctions (a smooth minimum is no exact distance there).
+    assert np.median(np.abs(norm - 1.0)) < 0.02
+    assert np.percentile(np.abs(norm - 1.0), 90) < 0.1
+    assert norm.min() > 0.3 and norm.max() < 1.2
+
+
+def test_gradient_is_unit_at_a_tube_wall():
+    grid = bake_capsules(straight_tube(), spacing=0.25e-3, band=2e-3)
+    ang = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    p = np.stack([4e-3 * np.cos(ang), 4e-3 * np.sin(ang), np.full_like(ang, -20e-3)], 1)
+    d, g = jax.vmap(lambda q: grid_distance_and_gradient(grid, q))(jnp.asarray(p, jnp.float32))
+    np.testing.assert_allclose(np.asarray(d), 0.0, atol=0.02e-3)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(g), axis=1), 1.0, atol=0.02)
+    radial = np.sum(np.asarray(g) * p / 4e-3, axis=1)  # points into the tissue
+    assert radial.min() > 0.98
+
+
+def test_grad_of_lookup_matches_analytic_gradient_and_fd(small_airway):
+    grid = small_airway.grid
+    p = jnp.asarray(grid_error_samples(small_airway.tree, 256, 1e-3, seed=4))
+    auto = jax.vmap(jax.grad(lambda q: grid_distance(grid, q)))(p)
+    _, g = jax.vmap(lambda q: grid_distance_and_gradient(grid, q))(p)
+    np.testing.assert_allclose(auto, g, atol=1e-4)
+    # Central finite differences of the analytic field agree with its autodiff gradient.
+    caps = small_airway.caps
+    fa = jax.vmap(lambda q: analytic_distance(caps, q))
+    ga = np.asarray(jax.vmap(jax.grad(lambda q: analytic_distance(caps, q)))(p))
+    eps = 1e-6
+    fd = np.stack(
+        [
+            (np.asarray(fa(p + eps * e)) - np.asarray(fa(p - eps * e))) / (2 * eps)
+            for e in np.eye(3, dtype=np.float32)
+        ],
+        1,
+    )
+    assert np.all(np.isfinite(ga))
+    assert np.median(np.abs(fd - ga)) < 1e-2
+
+
+def test_far_outside_reads_far():
+    caps = straight_tube()
+    grid = bake_capsules(caps, spacing=0.5e-3, band=2e-3)
+    d = grid_distance(grid, jnp.array([0.5, 0.5, 0.5]))
+    assert float(d) == pytest.approx(float(grid.far))
+    _, g = grid_distance_and_gradient(grid, jnp.array([0.05, 0.0, -0.02]))
+    assert np.all(np.asarray(g) == 0.0)
