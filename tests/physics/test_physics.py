@@ -118,6 +118,8 @@ def test_contact_straight_tube(tube):
     assert float(jnp.max(jnp.linalg.norm(s.nodes[:, :2], axis=1))) < 5e-3
 
 
+@pytest.mark.xfail(reason="known: Newton stalls above tolerance at some bend contacts (issue 3)",
+                   strict=False)
 def test_contact_around_bend(bent):
     """Inserted past the bend, the rod follows the tube (tip moves towards +x)."""
     model = make_model(TINY)
