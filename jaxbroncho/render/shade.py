@@ -149,6 +149,32 @@ def mucosa_albedo(cfg: ShadingConfig, point: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------
 
 
+def radiance(
+    cfg: ShadingConfig,
+    point: jax.Array,
+    normal: jax.Array,
+    view: jax.Array,
+    range_: jax.Array,
+) -> jax.Array:
+    """Linear radiance reaching the lens from one wall point (before tone mapping).
+
+    Args:
+      cfg: shading.
+      point: (3,) float, metres, world frame: the wall point seen.
+      normal: (3,) float, unit, facing the lumen.
+      view: (3,) float, unit: direction from the camera to the point.
+      range_: () float, metres: distance from the camera (and the light).
+    Returns:
+      (3,) float RGB, >= 0; 1 is the tone curve's knee. Scales as
+      ``range_**-2`` (point light at the lens).
+    """
+    albedo = mucosa_albedo(cfg, point)
+    cos_l = jnp.clip(-jnp.sum(normal * view), 0.0, 1.0)  # light = view direction
+    spec = _power(cos_l, cfg.shininess)  # half vector = light = view
+    irradiance = jnp.square(cfg.exposure_distance / jnp.maximum(range_, 1e-4))
+    return irradiance * (cfg.diffuse * cos_l * albedo + cfg.specular * spec)
+
+
 def shade(
     cfg: ShadingConfig,
     point: jax.Array,
@@ -161,26 +187,17 @@ def shade(
     """Colour of one pixel.
 
     Args:
-      cfg: shading.
-      point: (3,) float, metres, world frame: the wall point seen.
-      normal: (3,) float, unit, facing the lumen.
-      view: (3,) float, unit: direction from the camera to the point.
-      range_: () float, metres: distance from the camera (and the light).
+      cfg, point, normal, view, range_: as ``radiance``.
       cos_axis: () float: cosine of the pixel ray's angle to the optical
         axis (for vignetting).
       hit: () bool: false for the far lumen (black).
     Returns:
       (3,) float RGB in [0, 1].
     """
-    albedo = mucosa_albedo(cfg, point)
-    cos_l = jnp.clip(-jnp.sum(normal * view), 0.0, 1.0)  # light = view direction
-    spec = _power(cos_l, cfg.shininess)  # half vector = light = view
-    irradiance = jnp.square(cfg.exposure_distance / jnp.maximum(range_, 1e-4))
-    radiance = irradiance * (cfg.diffuse * cos_l * albedo + cfg.specular * spec)
-    radiance = radiance * _power(cos_axis, cfg.vignetting)
+    rad = radiance(cfg, point, normal, view, range_) * _power(cos_axis, cfg.vignetting)
     # Soft-knee tone curve: linear for dim walls, saturating smoothly (and
     # differentiably) for walls touching the lens.
-    tone = 1.0 - jnp.exp(-radiance)
+    tone = 1.0 - jnp.exp(-rad)
     # The floor keeps the gamma curve's slope finite at black.
     rgb = _power(jnp.maximum(tone, 1e-6), 1.0 / cfg.gamma)
     return jnp.where(hit, rgb, 0.0)
