@@ -72,7 +72,13 @@ class RobotConfig:
       n_sheath, n_endo: element counts (20, 8).
       contact_stiffness: penalty stiffness per contact sample, N/m (2e4); a
         1 N contact sinks 0.05 mm into the wall.
-      max_iters: cap on Newton iterations per solve (24).
+      force_limit: largest contact force an actuation change may build up
+        at one sample, N (2.0): the feeder and the tendons stall beyond it
+        (``solver.stall_search``); the paper measures below about 1.2 N.
+      max_iters: cap on Newton iterations per solve, all stall trials
+        together (24).
+      trial_iters: Newton iterations one stall trial may take before a
+        smaller part of the actuation change is tried (6).
       tol: absolute residual tolerance, the largest joint-torque imbalance,
         N m (1e-5).
       rtol: relative tolerance (1e-4), times the load moment scale
@@ -106,7 +112,9 @@ class RobotConfig:
     n_sheath: int = 20
     n_endo: int = 8
     contact_stiffness: float = 2e4
+    force_limit: float = 2.0
     max_iters: int = 24
+    trial_iters: int = 6
     tol: float = 1e-5
     rtol: float = 1e-4
     max_rotation: float = 0.3
@@ -150,6 +158,12 @@ class RobotConfig:
             raise ValueError(
                 f"RobotConfig.max_iters={self.max_iters!r} must be an int in [1, 1000]"
             )
+        _check("force_limit", self.force_limit, 0.0, 1e4)
+        if not isinstance(self.trial_iters, int) or not 1 <= self.trial_iters <= self.max_iters:
+            raise ValueError(
+                f"RobotConfig.trial_iters={self.trial_iters!r} must be an int in "
+                f"[1, max_iters={self.max_iters}]"
+            )
         _check("tol", self.tol, 0.0, 1.0)
         _check("rtol", self.rtol, 0.0, 1.0, lo_open=False)
         _check("max_rotation", self.max_rotation, 0.0, math.pi)
@@ -170,10 +184,10 @@ class RobotModel:
       act_lo, act_hi: (6,) actuation limits, layout of ``Actuation.vector``
         (m, rad, rad, m, rad, rad); the bend rows bound each component.
       step_translation, step_bend: () action increments, m and rad.
-      contact_stiffness: () N/m.
+      contact_stiffness: () N/m; force_limit: () N (stall threshold).
       tol: () absolute residual tolerance, N m; rtol: () relative.
       max_rotation: () rad.
-      n_sheath, n_endo, max_iters: static ints.
+      n_sheath, n_endo, max_iters, trial_iters: static ints.
     """
 
     EI_sheath: jax.Array
@@ -190,12 +204,14 @@ class RobotModel:
     step_translation: jax.Array
     step_bend: jax.Array
     contact_stiffness: jax.Array
+    force_limit: jax.Array
     tol: jax.Array
     rtol: jax.Array
     max_rotation: jax.Array
     n_sheath: int = struct.field(pytree_node=False, default=20)
-    n_endo: int = struct.field(pytree_node=False, default=8)
+    n_endo: int = struct.field(pytree_node=False, default=6)
     max_iters: int = struct.field(pytree_node=False, default=24)
+    trial_iters: int = struct.field(pytree_node=False, default=6)
 
     @property
     def n_elements(self) -> int:
@@ -232,12 +248,14 @@ def make_model(config: RobotConfig, dtype=jnp.float32) -> RobotModel:
         step_translation=a(c.step_translation),
         step_bend=a(c.step_bend),
         contact_stiffness=a(c.contact_stiffness),
+        force_limit=a(c.force_limit),
         tol=a(c.tol),
         rtol=a(c.rtol),
         max_rotation=a(c.max_rotation),
         n_sheath=c.n_sheath,
         n_endo=c.n_endo,
         max_iters=c.max_iters,
+        trial_iters=c.trial_iters,
     )
 
 

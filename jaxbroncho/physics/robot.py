@@ -60,6 +60,7 @@ def init_state(model: RobotModel, grid: SDFGrid, entry: jax.Array, entry_dir: ja
         converged=jnp.array(False),
         nonfinite=jnp.array(False),
         clipped=clipped,
+        stalled=jnp.array(False),
     )
     return solve(model, grid, state, entry, jnp.asarray(entry_dir, dt))
 

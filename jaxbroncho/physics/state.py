@@ -34,6 +34,8 @@ class RobotState:
       converged: () bool: residual below the model's tolerance and finite.
       nonfinite: () bool: the last solve produced a non-finite shape (rejected).
       clipped: () bool: the last actuation command was clipped to the limits.
+      stalled: () bool: the last solve reached only part of the command (the
+        actuators stalled against the wall, ``solver.stall_search``).
     """
 
     actuation: Actuation
@@ -50,3 +52,4 @@ class RobotState:
     converged: jax.Array
     nonfinite: jax.Array
     clipped: jax.Array
+    stalled: jax.Array

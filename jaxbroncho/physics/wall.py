@@ -35,14 +35,15 @@ def wall_depth_and_normal(grid: SDFGrid, p: jax.Array):
       d: () float, m: mean of the four samples.
       n: (3,) float: sum_k v_k d_k / (4 delta); points into the tissue, about
         unit length near the wall.
-      dn: (3, 3) float, 1/m: dn/dp (symmetrised), the wall curvature the
-        Newton Jacobian needs.
+      dn: (3, 3) float, 1/m: dn/dp, exact for the stencil (not symmetric).
+      dd: (3,) float: dd/dp, exact for the stencil (the mean trilinear
+        gradient; close to n but not equal, and the Newton Jacobian needs the
+        exact one to converge quadratically).
     """
     v = jnp.asarray(_TETRA, p.dtype)
     delta = grid.spacing.astype(p.dtype)
     d, g = jax.vmap(lambda q: grid_distance_and_gradient(grid, q))(p[None, :] + delta * v)
-    dn = (v.T @ g) / (4.0 * delta)
-    return jnp.mean(d), (v.T @ d) / (4.0 * delta), 0.5 * (dn + dn.T)
+    return jnp.mean(d), (v.T @ d) / (4.0 * delta), (v.T @ g) / (4.0 * delta), jnp.mean(g, 0)
 
 
 def gaps(grid: SDFGrid, samples: jax.Array, radius: jax.Array):
@@ -51,10 +52,11 @@ def gaps(grid: SDFGrid, samples: jax.Array, radius: jax.Array):
     Args:
       samples: (M, 3) float, m, world; radius: (M,) float, m.
     Returns:
-      phi (M,) m (positive inside the wall), normal (M, 3), dn (M, 3, 3) 1/m.
+      phi (M,) m (positive inside the wall), normal (M, 3), dn (M, 3, 3) 1/m
+      (d normal / dp), dphi (M, 3) (d phi / dp).
     """
-    d, n, dn = jax.vmap(wall_depth_and_normal, in_axes=(None, 0))(grid, samples)
-    return d + radius, n, dn
+    d, n, dn, dd = jax.vmap(wall_depth_and_normal, in_axes=(None, 0))(grid, samples)
+    return d + radius, n, dn, dd
 
 
 def contact_forces(phi: jax.Array, stiffness: jax.Array) -> jax.Array:

@@ -118,8 +118,6 @@ def test_contact_straight_tube(tube):
     assert float(jnp.max(jnp.linalg.norm(s.nodes[:, :2], axis=1))) < 5e-3
 
 
-@pytest.mark.xfail(reason="known: Newton stalls above tolerance at some bend contacts (issue 3)",
-                   strict=False)
 def test_contact_around_bend(bent):
     """Inserted past the bend, the rod follows the tube (tip moves towards +x)."""
     model = make_model(TINY)
@@ -171,3 +169,19 @@ def test_nonfinite_solve_is_rejected(tube):
     np.testing.assert_array_equal(np.asarray(out.actuation.vector),
                                   np.asarray(s.actuation.vector))
     assert np.all(np.isfinite(np.asarray(out.theta)))
+
+
+def test_actuators_stall_at_the_force_limit(tube):
+    """Bending hard against the wall stalls the tendons below ``force_limit``."""
+    cfg = RobotConfig(n_sheath=8, n_endo=4, force_limit=1.0)
+    model = make_model(cfg)
+    s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    f = jax.jit(step)
+    for a in [0] * 15 + [2] * 6:
+        s = f(model, tube, s, a, ENTRY, DOWN)
+        assert bool(s.converged)
+        assert float(contact_force_max(s)) <= cfg.force_limit * (1 + 1e-3)
+    assert bool(s.stalled)
+    # The bend reached stays below the command of 6 x 0.2 rad.
+    assert float(s.actuation.sheath_bend[0]) < 6 * cfg.step_bend - 1e-3
+    assert float(s.penetration) < 0.5e-3
