@@ -24,7 +24,7 @@ from jaxbroncho.airways.config import AirwayConfig, get_case
 from jaxbroncho.airways.generator import generate_tree
 from jaxbroncho.airways.tree import AirwayTree
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # bump whenever the generator or the bake changes
 MIN_BLEND = 0.5e-3  # metres; keeps the grid's interpolation error small at junctions
 MAX_BLEND = 3.0e-3
 
@@ -114,17 +114,17 @@ def build_airway(config: AirwayConfig | str = "default", cache: bool = True) -> 
     cfg = get_case(config) if isinstance(config, str) else config
     tree, stats = generate_tree(cfg)
     caps = tree_capsules(tree, cfg.blend)
-    est = sdf_lib.estimate_grid_bytes(caps, cfg.grid_spacing, cfg.grid_band)
-    if est > cfg.max_grid_bytes:
-        raise ValueError(
-            f"AirwayConfig.grid_spacing = {cfg.grid_spacing} m would need up to {est / 2**30:.2f} "
-            f"GiB for the SDF grid, over max_grid_bytes = {cfg.max_grid_bytes / 2**30:.2f} GiB; "
-            "use a coarser grid_spacing, a narrower grid_band or a lower max_generation"
-        )
     path = cache_dir() / f"{cfg.name}-{_cache_key(cfg)}.npz"
     grid = _load_grid(path) if cache else None
     if grid is None:
-        grid = sdf_lib.bake_capsules(caps, spacing=cfg.grid_spacing, band=cfg.grid_band)
+        try:
+            grid = sdf_lib.bake_capsules(caps, spacing=cfg.grid_spacing, band=cfg.grid_band,
+                                         max_bytes=cfg.max_grid_bytes)
+        except sdf_lib.GridTooLarge as err:
+            raise ValueError(
+                f"AirwayConfig.grid_spacing = {cfg.grid_spacing} m needs {err.nbytes / 2**30:.2f} "
+                f"GiB for the SDF grid, over max_grid_bytes = {err.limit / 2**30:.2f} GiB; use a "
+                "coarser grid_spacing, a narrower grid_band or a lower max_generation") from None
         if cache:
             _save_grid(path, grid)
     trachea = np.asarray(tree.points[0])

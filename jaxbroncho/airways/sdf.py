@@ -137,6 +137,14 @@ def analytic_distance(caps: Capsules, p: jax.Array, far: float = 0.02) -> jax.Ar
     return jnp.minimum(acc, far)
 
 
+class GridTooLarge(ValueError):
+    """The planned grid would exceed the allowed memory (``nbytes`` attribute)."""
+
+    def __init__(self, nbytes: int, limit: int):
+        super().__init__(f"SDF grid needs {nbytes / 2**30:.2f} GiB, over {limit / 2**30:.2f} GiB")
+        self.nbytes, self.limit = nbytes, limit
+
+
 @struct.dataclass
 class SDFGrid:
     """Two-level sparse brick grid of the SDF.
@@ -252,20 +260,6 @@ def grid_distance_and_gradient(grid: SDFGrid, p: jax.Array) -> tuple[jax.Array, 
 # --------------------------------------------------------------------------
 
 
-def estimate_grid_bytes(caps: Capsules, spacing: float, band: float) -> int:
-    """Upper bound of the grid's memory, from capsule bounding boxes (bytes)."""
-    bs = BRICK * 2 * spacing
-    a, b = np.asarray(caps.a), np.asarray(caps.b)
-    r = np.maximum(np.asarray(caps.ra), np.asarray(caps.rb))
-    lo = np.minimum(a, b) - (r + band)[..., None]
-    hi = np.maximum(a, b) + (r + band)[..., None]
-    coarse = np.prod(np.ceil((hi - lo) / bs) + 1, axis=-1).sum()
-    lo = np.minimum(a, b) - (r + FINE_SHELL + bs)[..., None]
-    hi = np.maximum(a, b) + (r + FINE_SHELL + bs)[..., None]
-    fine = 8 * np.prod(np.ceil((hi - lo) / bs) + 1, axis=-1).sum()
-    return int(min(coarse + fine, coarse * 9) * APRON**3 * 4)
-
-
 FINE_SHELL = 1.5e-3  # metres outside the wall that are always refined
 
 
@@ -311,6 +305,7 @@ def bake_capsules(
     band: float = 5e-3,
     far: float | None = None,
     dtype=np.float32,
+    max_bytes: int | None = None,
 ) -> SDFGrid:
     """Bake the analytic SDF of ``caps`` to a two-level sparse brick grid.
 
@@ -329,6 +324,7 @@ def bake_capsules(
       band: accurate band outside the wall, metres.
       far: clamp value (default ``band + 8 * spacing``), metres.
       dtype: storage dtype of the pool.
+      max_bytes: refuse (``GridTooLarge``) before filling a larger grid.
     Returns:
       the grid.
     """
@@ -379,6 +375,9 @@ def bake_capsules(
     coarse_cells = np.argwhere(active & ~refined)
     ref_cells = np.argwhere(refined)
     n_coarse, n_ref = len(coarse_cells), len(ref_cells)
+    nbytes = (n_coarse + 8 * n_ref) * APRON**3 * np.dtype(dtype).itemsize
+    if max_bytes is not None and nbytes > max_bytes:
+        raise GridTooLarge(int(nbytes), int(max_bytes))
     table = -np.ones(shape, np.int32)
     table[tuple(coarse_cells.T)] = np.arange(n_coarse, dtype=np.int32)
     table[tuple(ref_cells.T)] = -2 - np.arange(n_ref, dtype=np.int32)
