@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from jaxbroncho.airways.sdf import SDFGrid
 from jaxbroncho.render.camera import CameraConfig, pixel_direction_camera, pixel_grid
-from jaxbroncho.render.field import GridField
+from jaxbroncho.render.field import GridField, central_gradient
 from jaxbroncho.render.overlay import (
     OverlayConfig,
     Polyline,
@@ -135,8 +135,16 @@ def render(
     def pixel(i, j, t0):
         h, direction = _pixel_hit(cfg, field, position, rotation, i, j, t0)
         scale = jnp.sqrt(jnp.sum(direction * direction))
+        view = direction / scale
+        normal = h.normal
+        if shading.smooth_normals:
+            g = central_gradient(field, h.point, getattr(field, "spacing", 0.25e-3))
+            normal = -g / jnp.sqrt(jnp.sum(g * g) + 1e-30)
+        # Wall length under one pixel: range over focal, stretched by obliquity.
+        cos_in = jnp.maximum(-jnp.sum(normal * view), 0.2)
+        footprint = h.t * scale / (cfg.focal * cos_in)
         rgb = shade(
-            shading, h.point, h.normal, direction / scale, h.t * scale, 1.0 / scale, h.hit
+            shading, h.point, normal, view, h.t * scale, 1.0 / scale, h.hit, footprint
         )
         if segs is not None:
             centre = jnp.stack([i, j]).astype(jnp.float32) + 0.5

@@ -50,8 +50,16 @@ class Scene:
 
 
 @functools.lru_cache(maxsize=2)
-def load_scene(case: str = "default", spacing: float = RENDER_SPACING) -> Scene:
-    """Build (and memoise) the scene of a named airway case."""
-    airway = build_airway(get_case(case))
+def load_scene(case: str = "default", spacing: float = RENDER_SPACING, **overrides) -> Scene:
+    """Build (and memoise) the scene of a named airway case.
+
+    case: ``get_case`` name; spacing: render grid spacing, metres;
+    overrides: ``AirwayConfig`` fields to change (e.g. ``max_generation``).
+    """
+    cfg = get_case(case)
+    if overrides:
+        cfg = cfg.replace(name=f"{case}-render-{abs(hash(tuple(sorted(overrides.items()))))}",
+                          **overrides)
+    airway = build_airway(cfg)
     field = render_grid_from_sdf(airway.grid, spacing=spacing)
     return Scene(airway=airway, grid=airway.grid, field=field)

@@ -42,19 +42,23 @@ class ShadingConfig:
         noise range; 0 turns vessels off).
       vignetting: >= 0: exponent on the cosine of the off-axis angle (0 off).
       gamma: display gamma, > 0 (1 keeps linear output).
+      smooth_normals: shade with ``central_gradient`` normals (four extra
+        field reads a pixel; no cell facets in close-ups) instead of the
+        trilinear gradient the tracer already has.
     """
 
     exposure_distance: float = 8e-3
     diffuse: float = 0.9
     specular: float = 0.35
     shininess: float = 32.0
-    mucosa: tuple[float, float, float] = (0.82, 0.40, 0.36)
-    mucosa_light: tuple[float, float, float] = (0.93, 0.64, 0.56)
-    vessel: tuple[float, float, float] = (0.50, 0.07, 0.08)
+    mucosa: tuple[float, float, float] = (0.86, 0.34, 0.26)
+    mucosa_light: tuple[float, float, float] = (0.96, 0.58, 0.46)
+    vessel: tuple[float, float, float] = (0.55, 0.06, 0.05)
     texture_scale: float = 4e-3
     vessel_width: float = 0.08
     vignetting: float = 2.0
     gamma: float = 2.0
+    smooth_normals: bool = False
 
     def __post_init__(self):
         def check(name, ok, allowed):
@@ -118,12 +122,14 @@ def value_noise(x: jax.Array) -> jax.Array:
     return b[0] + (b[1] - b[0]) * w[2]
 
 
-def mucosa_albedo(cfg: ShadingConfig, point: jax.Array) -> jax.Array:
+def mucosa_albedo(cfg: ShadingConfig, point: jax.Array, footprint: jax.Array = 0.0) -> jax.Array:
     """Albedo of the airway wall at one world point.
 
     Args:
       cfg: shading.
       point: (3,) float, metres, world frame (a point on the wall).
+      footprint: () float, metres: wall length one pixel covers; vessels
+        thinner than a pixel fade out instead of aliasing into speckle.
     Returns:
       (3,) float RGB albedo in [0, 1].
     """
@@ -140,7 +146,9 @@ def mucosa_albedo(cfg: ShadingConfig, point: jax.Array) -> jax.Array:
     ridge = jnp.abs(2.0 * n - 1.0)
     s = jnp.clip(1.0 - ridge / cfg.vessel_width, 0.0, 1.0)
     # Fewer vessels where the blotch noise is pale (they come and go).
-    strength = (s * s) * jnp.clip(1.4 - 1.2 * blotch, 0.0, 1.0)
+    period = cfg.texture_scale / 3.0
+    lod = jnp.clip((0.4 * period - footprint) / (0.25 * period), 0.0, 1.0)
+    strength = (s * s) * jnp.clip(1.4 - 1.2 * blotch, 0.0, 1.0) * lod
     return base + (jnp.asarray(cfg.vessel) - base) * strength
 
 
@@ -155,6 +163,7 @@ def radiance(
     normal: jax.Array,
     view: jax.Array,
     range_: jax.Array,
+    footprint: jax.Array = 0.0,
 ) -> jax.Array:
     """Linear radiance reaching the lens from one wall point (before tone mapping).
 
@@ -164,11 +173,12 @@ def radiance(
       normal: (3,) float, unit, facing the lumen.
       view: (3,) float, unit: direction from the camera to the point.
       range_: () float, metres: distance from the camera (and the light).
+      footprint: () float, metres: wall length one pixel covers.
     Returns:
       (3,) float RGB, >= 0; 1 is the tone curve's knee. Scales as
       ``range_**-2`` (point light at the lens).
     """
-    albedo = mucosa_albedo(cfg, point)
+    albedo = mucosa_albedo(cfg, point, footprint)
     cos_l = jnp.clip(-jnp.sum(normal * view), 0.0, 1.0)  # light = view direction
     spec = _power(cos_l, cfg.shininess)  # half vector = light = view
     irradiance = jnp.square(cfg.exposure_distance / jnp.maximum(range_, 1e-4))
@@ -183,18 +193,20 @@ def shade(
     range_: jax.Array,
     cos_axis: jax.Array,
     hit: jax.Array,
+    footprint: jax.Array = 0.0,
 ) -> jax.Array:
     """Colour of one pixel.
 
     Args:
-      cfg, point, normal, view, range_: as ``radiance``.
+      cfg, point, normal, view, range_, footprint: as ``radiance``.
       cos_axis: () float: cosine of the pixel ray's angle to the optical
         axis (for vignetting).
       hit: () bool: false for the far lumen (black).
     Returns:
       (3,) float RGB in [0, 1].
     """
-    rad = radiance(cfg, point, normal, view, range_) * _power(cos_axis, cfg.vignetting)
+    rad = radiance(cfg, point, normal, view, range_, footprint)
+    rad = rad * _power(cos_axis, cfg.vignetting)
     # Soft-knee tone curve: linear for dim walls, saturating smoothly (and
     # differentiably) for walls touching the lens.
     tone = 1.0 - jnp.exp(-rad)
