@@ -71,7 +71,14 @@ def bench_physics(args) -> dict:
     }
 
 
-COMMANDS = {"physics": bench_physics}
+def bench_render(args) -> dict:
+    """Frames per second of the endoscope camera (``jaxbroncho.render.bench``)."""
+    from jaxbroncho.render.bench import bench_render as run
+
+    return run(args.batch)
+
+
+COMMANDS = {"physics": bench_physics, "render": bench_render}
 
 
 def main(argv=None):

@@ -33,7 +33,7 @@ def bench_poses(scene, batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarra
     per = -(-batch // len(TASKS))
     for k, name in enumerate(TASKS):
         p, r = path_views(
-            scene.path(name), per, jitter=1.5e-3, tilt_deg=25.0, seed=seed + k, max_offset=1.5e-3
+            scene.path(name), per, jitter=0.5e-3, tilt_deg=25.0, seed=seed + k, max_offset=0.5e-3
         )
         pos.append(p)
         rot.append(r)

@@ -28,7 +28,8 @@ class Scene:
     Attributes:
       airway: the ``jaxbroncho.airways.Airway``.
       grid: its baked SDF grid (float32, fine).
-      field: the fast render field (``render_grid_from_sdf(grid)``).
+      field: the fast render field (``render_grid_from_sdf(grid)``, cell
+        layout: one contiguous read a lookup).
     """
 
     airway: object
@@ -61,5 +62,5 @@ def load_scene(case: str = "default", spacing: float = RENDER_SPACING, **overrid
         cfg = cfg.replace(name=f"{case}-render-{abs(hash(tuple(sorted(overrides.items()))))}",
                           **overrides)
     airway = build_airway(cfg)
-    field = render_grid_from_sdf(airway.grid, spacing=spacing)
+    field = render_grid_from_sdf(airway.grid, spacing=spacing, layout="cells")
     return Scene(airway=airway, grid=airway.grid, field=field)
