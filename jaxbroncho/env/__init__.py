@@ -1,0 +1,20 @@
+"""The bronchoscopy environment (Brax Env), its reward, tasks and explorer.
+
+airways -> physics -> render -> env -> agents: this layer composes the first
+three into an RL environment and knows nothing of the agents.
+"""
+
+from jaxbroncho.env.bronchoscopy import NUM_ACTIONS, BronchoEnv, EnvState, make_env
+from jaxbroncho.env.config import EXIT_NAMES, RANDOM, EnvConfig
+from jaxbroncho.env.tasks import TaskTable
+
+__all__ = [
+    "EXIT_NAMES",
+    "NUM_ACTIONS",
+    "RANDOM",
+    "BronchoEnv",
+    "EnvConfig",
+    "EnvState",
+    "TaskTable",
+    "make_env",
+]

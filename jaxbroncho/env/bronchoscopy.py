@@ -1,0 +1,288 @@
+"""The bronchoscopy environment: a ``brax.envs.base.Env`` for one robot.
+
+POMDP of the paper (section III-B): the observation is the three latest
+endoscope frames and the robot's backbone points; the action one of the 12
+discrete actuations; the reward Eq. 1-5. One step is a pipeline of stages:
+
+    robot  = physics.apply_action(...)   # actuation command, clipped
+    robot  = physics.solve(...)          # quasi-static equilibrium with contact
+    frame  = render(...)                 # one new 64x64 frame from the tip
+    reward, exit = reward_and_exit(...)  # Eq. 1-5, exits, success
+
+All mutable state lives in ``State.pipeline_state`` (an ``EnvState``), which
+is what Brax's ``AutoResetWrapper`` restores, so the env works under Brax's
+``VmapWrapper``, ``EpisodeWrapper`` and ``AutoResetWrapper``. Functions are
+for one environment; batching is the wrappers' job.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+from flax import struct
+
+from jaxbroncho import physics
+from jaxbroncho.airways import Airway, build_airway
+from jaxbroncho.env.config import (
+    EXIT_NONE,
+    EXIT_NUMERICAL,
+    EXIT_SUCCESS,
+    EXIT_TIME,
+    EnvConfig,
+)
+from jaxbroncho.env.reward import locate, reward_and_exit
+from jaxbroncho.env.tasks import TaskTable, target_branches, task_table
+from jaxbroncho.render import CameraConfig, render
+
+NUM_ACTIONS = physics.NUM_ACTIONS
+SHEATH_ACTIONS = 6  # actions 0..5 drive the sheath, 6..11 the endoscope
+PRIOR_GENERATION = 3  # the convenience prior switches tubes at this generation
+
+
+@struct.dataclass
+class EnvState:
+    """Everything that changes during an episode (Brax's ``pipeline_state``).
+
+    Attributes:
+      robot: the physics state.
+      frames: (3, H, W, 3) uint8: I_{t-2}, I_{t-1}, I_t.
+      task: () int32: row of the ``TaskTable``.
+      k: () int32: current branch on the reference path (its generation).
+      steps: () int32: actions taken this episode.
+      travel: () float, m: tip path length this episode.
+      force_max: () float, N: largest contact force this episode.
+      force_sum: () float, N: sum over steps of the per-step largest force.
+      reason: () int32: exit reason once done (``config.EXIT_NAMES``).
+      stiffness: (2,) float: Young's modulus factors (sheath, endoscope).
+      rng: PRNG key of this episode (for policies that want one).
+    """
+
+    robot: physics.RobotState
+    frames: jax.Array
+    task: jax.Array
+    k: jax.Array
+    steps: jax.Array
+    travel: jax.Array
+    force_max: jax.Array
+    force_sum: jax.Array
+    reason: jax.Array
+    stiffness: jax.Array
+    rng: jax.Array
+
+
+class BronchoEnv(Env):
+    """Robotic bronchoscopy to a target (see the module docstring).
+
+    Args:
+      config: the environment's settings.
+      airway: an already built airway (default: ``build_airway(config.case)``).
+      robot: robot settings.
+      camera: camera settings (default: ``config.image_size`` square,
+        ``config.fov_deg``).
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig = EnvConfig(),
+        airway: Airway | None = None,
+        robot: physics.RobotConfig = physics.RobotConfig(),
+        camera: CameraConfig | None = None,
+    ):
+        self.config = config
+        self.airway = airway if airway is not None else build_airway(config.case)
+        self.robot_config = robot
+        self.model = physics.make_model(robot)
+        self.camera = camera or CameraConfig(
+            width=config.image_size, height=config.image_size, fov_deg=config.fov_deg
+        )
+        self.tasks: TaskTable = task_table(self.airway, target_branches(self.airway, config))
+        self.grid = self.airway.grid
+        self.entry = self.airway.entry
+        self.entry_dir = self.airway.entry_dir
+
+    # -- the Brax contract ---------------------------------------------------
+    @property
+    def observation_size(self):
+        c = self.camera
+        return {
+            "pixels/frames": (3, c.height, c.width, 3),
+            "proprio": (3 * self.config.n_backbone,),
+        }
+
+    @property
+    def action_size(self) -> int:
+        return NUM_ACTIONS
+
+    @property
+    def backend(self) -> str:
+        return "jaxbroncho"
+
+    def reset(self, rng: jax.Array) -> State:
+        """A new episode: robot at its initial insertion, a (drawn) target."""
+        k_task, k_stiff, k_ep = jax.random.split(rng, 3)
+        task = jax.random.randint(k_task, (), 0, self.tasks.size)
+        j = self.config.stiffness_jitter
+        stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
+        model = self._model(stiffness)
+        robot = physics.init_state(model, self.grid, self.entry, self.entry_dir)
+        frame = self._frame(model, robot)
+        zero = jnp.zeros(())
+        es = EnvState(
+            robot=robot,
+            frames=jnp.stack([frame] * 3),
+            task=task.astype(jnp.int32),
+            k=jnp.zeros((), jnp.int32),
+            steps=jnp.zeros((), jnp.int32),
+            travel=zero,
+            force_max=zero,
+            force_sum=zero,
+            reason=jnp.asarray(EXIT_NONE, jnp.int32),
+            stiffness=stiffness,
+            rng=k_ep,
+        )
+        k, _ = locate(
+            physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
+        )
+        es = es.replace(k=k)
+        info = {"truncation": zero, "action_clipped": zero, "terms": self._zero_terms()}
+        return State(
+            pipeline_state=es,
+            obs=self._obs(model, es),
+            reward=zero,
+            done=zero,
+            metrics=self._metrics(es, robot, zero, jnp.zeros((), bool)),
+            info=info,
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One action. ``action``: () int in [0, 12); out of range raises (concrete)
+        or is clipped and flagged in ``info['action_clipped']`` (traced)."""
+        action, clipped = self.check_action(action)
+        cfg = self.config
+        es: EnvState = state.pipeline_state
+        model = self._model(es.stiffness)
+        if cfg.prior:
+            action = self.apply_prior(es, action)
+        tip_before = physics.tip_pose(model, es.robot)[0]
+        robot = physics.apply_action(model, es.robot, action)
+        robot = physics.solve(model, self.grid, robot, self.entry, self.entry_dir)
+        tip, _ = physics.tip_pose(model, robot)
+        frame = self._frame(model, robot)
+
+        t = self.tasks
+        k, path_dist = locate(tip, t.lines[es.task], t.num[es.task], es.k)
+        robot_dir = robot.nodes[-1] - robot.nodes[-3]
+        branch_dir = t.ends[es.task, k] - t.starts[es.task, k]
+        f_now = physics.contact_force_max(robot)
+        reward, reason, terms = reward_and_exit(
+            cfg, tip, robot_dir, branch_dir, t.ends[es.task, k], t.target[es.task], f_now, path_dist
+        )
+        steps = es.steps + 1
+        numerical = robot.nonfinite
+        timeout = (steps >= cfg.max_actions) & (reason == EXIT_NONE)
+        reason = jnp.where(numerical, EXIT_NUMERICAL, jnp.where(timeout, EXIT_TIME, reason))
+        # A numerical failure is no fault of the policy: no reward, and it is
+        # a truncation (bootstrap), like the time limit.
+        reward = jnp.where(numerical, 0.0, reward)
+        done = (reason != EXIT_NONE).astype(jnp.float32)
+        truncation = (timeout | numerical).astype(jnp.float32)
+
+        es = es.replace(
+            robot=robot,
+            frames=jnp.concatenate([es.frames[1:], frame[None]], 0),
+            k=k,
+            steps=steps,
+            travel=es.travel + jnp.sqrt(jnp.sum((tip - tip_before) ** 2) + 1e-18),
+            force_max=jnp.maximum(es.force_max, f_now),
+            force_sum=es.force_sum + f_now,
+            reason=reason,
+        )
+        info = dict(state.info)
+        info.update(truncation=truncation, action_clipped=clipped.astype(jnp.float32), terms=terms)
+        return state.replace(
+            pipeline_state=es,
+            obs=self._obs(model, es),
+            reward=reward,
+            done=done,
+            metrics=self._metrics(es, robot, f_now, robot.converged),
+            info=info,
+        )
+
+    # -- pieces ----------------------------------------------------------------
+    @staticmethod
+    def check_action(action) -> tuple[jax.Array, jax.Array]:
+        """Validate an action: concrete ones must be ints in [0, 12) (ValueError);
+        traced ones are clipped into range. Returns (action int32, clipped flag)."""
+        if not isinstance(action, jax.core.Tracer):
+            a = np.asarray(action)
+            if a.shape != () or not np.issubdtype(a.dtype, np.integer):
+                raise ValueError(
+                    f"action must be a single integer in [0, {NUM_ACTIONS}), got {action!r}"
+                )
+            if not 0 <= int(a) < NUM_ACTIONS:
+                raise ValueError(f"action {int(a)} is out of range [0, {NUM_ACTIONS})")
+        a = jnp.asarray(action)
+        a = (
+            a.astype(jnp.int32)
+            if jnp.issubdtype(a.dtype, jnp.integer)
+            else jnp.round(a).astype(jnp.int32)
+        )
+        clipped = (a < 0) | (a >= NUM_ACTIONS)
+        return jnp.clip(a, 0, NUM_ACTIONS - 1), clipped
+
+    def allowed_actions(self, es: EnvState) -> jax.Array:
+        """(12,) bool: the convenience prior's mask (sheath before generation 3)."""
+        sheath = es.k < PRIOR_GENERATION
+        return jnp.where(jnp.arange(NUM_ACTIONS) < SHEATH_ACTIONS, sheath, ~sheath)
+
+    def apply_prior(self, es: EnvState, action: jax.Array) -> jax.Array:
+        """Map an action of the disallowed tube to the same action of the allowed one."""
+        base = action % SHEATH_ACTIONS
+        return jnp.where(es.k < PRIOR_GENERATION, base, base + SHEATH_ACTIONS)
+
+    def _model(self, stiffness: jax.Array) -> physics.RobotModel:
+        rc = self.robot_config
+        return physics.with_youngs_moduli(
+            self.model, rc.sheath_E * stiffness[0], rc.endo_E * stiffness[1], rc
+        )
+
+    def _frame(self, model, robot) -> jax.Array:
+        pos, rot = physics.tip_pose(model, robot)
+        rgb, _ = render(self.camera, self.grid, pos, rot)
+        rgb = jnp.where(jnp.isfinite(rgb), rgb, 0.0)
+        return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+    def _obs(self, model, es: EnvState) -> dict:
+        pts = physics.backbone(model, es.robot, self.config.n_backbone)
+        proprio = ((pts - self.entry) / self.config.proprio_scale).reshape(-1)
+        return {
+            "pixels/frames": es.frames,
+            "proprio": jnp.where(jnp.isfinite(proprio), proprio, 0.0),
+        }
+
+    def _metrics(self, es: EnvState, robot, f_now, converged) -> dict:
+        steps = jnp.maximum(es.steps, 1)
+        length = self.tasks.length[es.task]
+        return {
+            "step/force_max": f_now,
+            "step/converged": converged.astype(jnp.float32),
+            "episode/success": (es.reason == EXIT_SUCCESS).astype(jnp.float32),
+            "episode/actions": es.steps.astype(jnp.float32),
+            "episode/tl": es.travel / length,
+            "episode/f_max": es.force_max,
+            "episode/f_mean": es.force_sum / steps,
+            "episode/generation": es.k.astype(jnp.float32),
+            "episode/exit_reason": es.reason.astype(jnp.float32),
+        }
+
+    @staticmethod
+    def _zero_terms() -> dict:
+        z = jnp.zeros(())
+        return {"r_d": z, "r_a": z, "r_b": z, "r_g": z, "angle": z}
+
+
+def make_env(config: EnvConfig = EnvConfig(), **kwargs) -> BronchoEnv:
+    """The environment of ``config`` (builds, or loads from cache, its airway)."""
+    return BronchoEnv(config, **kwargs)

@@ -1,0 +1,125 @@
+"""Configuration of the bronchoscopy environment (reward, exits, sensors, tasks).
+
+Frozen and validated at construction; see ``EnvConfig`` for every default and
+its unit. Knows nothing of agents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from jaxbroncho.airways.config import CASES, LOBES, MAX_SUPPORTED_GENERATION
+from jaxbroncho.airways.tasks import task_spec
+
+RANDOM = "random"
+
+# Why an episode ended (``metrics['episode/exit_reason']``).
+EXIT_NONE, EXIT_SUCCESS, EXIT_FORCE, EXIT_ANGLE, EXIT_DISTANCE, EXIT_TIME, EXIT_NUMERICAL = range(7)
+EXIT_NAMES = ("running", "success", "force", "angle", "distance", "max_actions", "numerical")
+
+
+def _range(name, value, lo, hi):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        raise ValueError(f"EnvConfig.{name} must be a number, got {value!r}")
+    if not lo <= value <= hi:
+        raise ValueError(f"EnvConfig.{name} = {value!r} is out of range [{lo}, {hi}]")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The environment's settings (units in brackets).
+
+    Task:
+      case: airway case name ('default', 'case1', ...).
+      task: 'UL5', 'UR5', 'LL5', 'LOBE:GEN[:RULE]', or 'random' (a target is
+        sampled at every reset among ``random_generations`` x ``random_lobes``).
+      random_generations: inclusive generation range of random targets.
+      random_lobes: lobes of random targets.
+    Reward (paper Eq. 1-5): R = w_distance * r_d + w_angle * r_a + r_b + r_g.
+      w_distance: weight of r_d = -||tip - g_k|| [1/m].
+      w_angle: weight of r_a = -(exp(angle / pi) - 1) [-].
+      break_penalty: r_b on an exit [-].
+      goal_reward: r_g on success [-].
+    Ends:
+      success_radius: tip-to-target distance that counts as reached [m]
+        (the biopsy tool's length, 7 mm).
+      max_actions: truncation (not termination) after this many actions.
+      force_exit: exit when the largest wall contact force exceeds this [N].
+      angle_exit: exit when the robot-to-branch angle exceeds this [rad].
+      path_exit: exit when the tip is farther than this from the path [m].
+    Sensors:
+      image_size: square camera resolution [px].
+      fov_deg: camera field of view [deg].
+      n_backbone: backbone points B_1..B_n in the observation.
+      proprio_scale: backbone coordinates are (B - entry) / proprio_scale [m].
+    Options:
+      prior: the paper's convenience prior: sheath actions only before
+        generation 3, endoscope actions only from generation 3 on (an action of
+        the other tube is mapped to the same action of the allowed one).
+      stiffness_jitter: domain randomisation of both Young's moduli, a factor
+        drawn uniformly in [1 - j, 1 + j] at every reset [-].
+    """
+
+    case: str = "default"
+    task: str = "UL5"
+    random_generations: tuple[int, int] = (2, 5)
+    random_lobes: tuple[str, ...] = LOBES
+    w_distance: float = 10.0
+    w_angle: float = 0.1
+    break_penalty: float = -20.0
+    goal_reward: float = 10.0
+    success_radius: float = 7e-3
+    max_actions: int = 500
+    force_exit: float = 3.0
+    angle_exit: float = 1.9
+    path_exit: float = 12e-3
+    image_size: int = 64
+    fov_deg: float = 110.0
+    n_backbone: int = 16
+    proprio_scale: float = 0.1
+    prior: bool = False
+    stiffness_jitter: float = 0.0
+
+    def __post_init__(self):
+        if self.case not in CASES:
+            raise ValueError(f"EnvConfig.case {self.case!r} unknown; known: {', '.join(CASES)}")
+        if self.task != RANDOM:
+            task_spec(self.task)  # raises a ValueError naming the problem
+        g0, g1 = self.random_generations
+        if not (1 <= g0 <= g1 <= MAX_SUPPORTED_GENERATION):
+            raise ValueError(
+                f"EnvConfig.random_generations = {self.random_generations!r} must "
+                f"satisfy 1 <= lo <= hi <= {MAX_SUPPORTED_GENERATION}"
+            )
+        bad = [lobe for lobe in self.random_lobes if lobe not in LOBES]
+        if bad or not self.random_lobes:
+            raise ValueError(
+                f"EnvConfig.random_lobes {self.random_lobes!r}: use lobes from {LOBES}"
+            )
+        _range("w_distance", self.w_distance, 0.0, 1e4)
+        _range("w_angle", self.w_angle, 0.0, 1e4)
+        _range("break_penalty", self.break_penalty, -1e4, 0.0)
+        _range("goal_reward", self.goal_reward, 0.0, 1e4)
+        _range("success_radius", self.success_radius, 1e-4, 0.1)
+        if not isinstance(self.max_actions, int) or not 1 <= self.max_actions <= 100_000:
+            raise ValueError(
+                f"EnvConfig.max_actions = {self.max_actions!r} must be an int in [1, 100000]"
+            )
+        _range("force_exit", self.force_exit, 1e-3, 1e3)
+        _range("angle_exit", self.angle_exit, 0.1, math.pi)
+        _range("path_exit", self.path_exit, 1e-3, 0.2)
+        if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
+            raise ValueError(
+                f"EnvConfig.image_size = {self.image_size!r} must be an int in [8, 1024]"
+            )
+        _range("fov_deg", self.fov_deg, 20.0, 170.0)
+        if not isinstance(self.n_backbone, int) or not 3 <= self.n_backbone <= 256:
+            raise ValueError(
+                f"EnvConfig.n_backbone = {self.n_backbone!r} must be an int in [3, 256]"
+            )
+        _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
+        _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
+
+    def replace(self, **changes) -> EnvConfig:
+        return dataclasses.replace(self, **changes)

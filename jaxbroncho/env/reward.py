@@ -1,0 +1,101 @@
+"""Where the tip is on the reference path, the paper's reward and the exits.
+
+Pure functions of one environment's quantities; no robot or camera types.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxbroncho.env.config import (
+    EXIT_ANGLE,
+    EXIT_DISTANCE,
+    EXIT_FORCE,
+    EXIT_NONE,
+    EXIT_SUCCESS,
+    EnvConfig,
+)
+
+
+def _point_polyline_distance(p: jax.Array, line: jax.Array) -> jax.Array:
+    """Distance from ``p`` (3,) to a polyline (P, 3), metres."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
+    d2 = jnp.sum((a + t[:, None] * ab - p) ** 2, -1)
+    return jnp.sqrt(jnp.min(d2) + 1e-18)
+
+
+def locate(tip: jax.Array, lines: jax.Array, num: jax.Array, k_prev: jax.Array):
+    """Current path branch and distance from the path.
+
+    Args:
+      tip: (3,) float, m.
+      lines: (K, P, 3) float, m: the path's branch centerlines (padded).
+      num: () int: valid branches.
+      k_prev: () int: the previous current branch.
+    Returns:
+      k: () int32: the current branch; it advances when the tip is nearer to a
+        deeper path branch than to the current one, and never goes back (the
+        reward keeps pulling towards the deepest branch reached).
+      dist: () float, m: distance from the tip to the reference path.
+    """
+    d = jax.vmap(lambda line: _point_polyline_distance(tip, line))(lines)
+    valid = jnp.arange(lines.shape[0]) < num
+    d = jnp.where(valid, d, jnp.inf)
+    # Ties (at a bifurcation) go to the deeper branch.
+    nearest = lines.shape[0] - 1 - jnp.argmin(d[::-1])
+    k = jnp.maximum(k_prev, nearest).astype(jnp.int32)
+    return k, jnp.min(d)
+
+
+def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:
+    """Angle between two vectors, rad, safe at zero length."""
+    nu = jnp.sqrt(jnp.sum(u * u) + 1e-18)
+    nv = jnp.sqrt(jnp.sum(v * v) + 1e-18)
+    c = jnp.clip(jnp.sum(u * v) / (nu * nv), -1.0, 1.0)
+    # arctan2 form: finite gradient at 0 and pi, unlike arccos.
+    s = jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0) + 1e-18)
+    return jnp.arctan2(s, c)
+
+
+def reward_and_exit(
+    cfg: EnvConfig, tip, robot_dir, branch_dir, goal_k, target, force_max, path_dist
+):
+    """The paper's reward (Eq. 1-5) and the exit reason of one step.
+
+    Args:
+      tip: (3,) m; robot_dir: (3,) third-to-first backbone point at the tip;
+      branch_dir: (3,) start-to-end of the current branch; goal_k: (3,) m, g_k;
+      target: (3,) m; force_max: () N; path_dist: () m.
+    Returns:
+      reward: () float; reason: () int32 (EXIT_NONE, EXIT_SUCCESS or an exit);
+      terms: dict of r_d, r_a, r_b, r_g and the angle (rad).
+    """
+    angle = angle_between(robot_dir, branch_dir)
+    r_d = -jnp.sqrt(jnp.sum((tip - goal_k) ** 2) + 1e-18)
+    r_a = -(jnp.exp(angle / jnp.pi) - 1.0)
+    success = jnp.sum((tip - target) ** 2) < cfg.success_radius**2
+    reason = jnp.where(
+        success,
+        EXIT_SUCCESS,
+        jnp.where(
+            force_max > cfg.force_exit,
+            EXIT_FORCE,
+            jnp.where(
+                angle > cfg.angle_exit,
+                EXIT_ANGLE,
+                jnp.where(path_dist > cfg.path_exit, EXIT_DISTANCE, EXIT_NONE),
+            ),
+        ),
+    )
+    broke = (reason != EXIT_NONE) & (reason != EXIT_SUCCESS)
+    r_b = jnp.where(broke, cfg.break_penalty, 0.0)
+    r_g = jnp.where(success, cfg.goal_reward, 0.0)
+    reward = cfg.w_distance * r_d + cfg.w_angle * r_a + r_b + r_g
+    return (
+        reward,
+        reason.astype(jnp.int32),
+        {"r_d": r_d, "r_a": r_a, "r_b": r_b, "r_g": r_g, "angle": angle},
+    )

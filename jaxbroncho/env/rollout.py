@@ -1,0 +1,127 @@
+"""``python -m jaxbroncho.env.rollout --task UL5 --policy explorer --trials 80 --json``.
+
+Runs ``--trials`` episodes in parallel (one vmapped, jitted step), each until
+success, an exit or 500 actions, and reports the paper's metrics: success
+rate, mean actions (successful trials), TL (tip path over reference path
+length, successful trials), F max and F mean (newtons). ``--out ul5.mp4``
+(or ``.gif``) writes a video of the first trial: the camera view beside a
+frontal view of the robot in the airway.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbroncho import physics
+from jaxbroncho.env.bronchoscopy import BronchoEnv
+from jaxbroncho.env.config import EXIT_NAMES, EnvConfig
+from jaxbroncho.env.explorer import ExplorerConfig, explorer_action, random_action
+
+POLICIES = ("explorer", "random")
+
+
+def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerConfig()):
+    """(EnvState, key) -> action for one environment."""
+    if name == "explorer":
+        return lambda es, key: explorer_action(env, es, key, explorer)
+    if name == "random":
+        return lambda es, key: random_action(env, es, key)
+    raise ValueError(f"unknown policy {name!r}; use one of {', '.join(POLICIES)}")
+
+
+def run_trials(
+    env: BronchoEnv, policy, trials: int, seed: int = 0, record: bool = False, progress: bool = True
+):
+    """Run ``trials`` episodes to their end; returns (per-trial metrics, trace of trial 0)."""
+    from tqdm import tqdm
+
+    def one_step(state, key):  # one environment; vmapped below
+        action = policy(state.pipeline_state, key)
+        nxt = env.step(state, action)
+        done = state.done > 0  # finished episodes stay as they ended
+        return jax.tree.map(lambda a, b: jnp.where(done, a, b), state, nxt), action
+
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(one_step))
+    key = jax.random.PRNGKey(seed)
+    key, k_reset = jax.random.split(key)
+    state = reset(jax.random.split(k_reset, trials))
+    trace = []
+    bar = tqdm(total=env.config.max_actions, desc="rollout", disable=not progress, leave=False)
+    for _ in range(env.config.max_actions):
+        if record:
+            es = jax.tree.map(lambda x: x[0], state.pipeline_state)
+            pos, rot = physics.tip_pose(env.model, es.robot)
+            trace.append((np.asarray(pos), np.asarray(rot), np.asarray(es.robot.nodes)))
+        key, k = jax.random.split(key)
+        state, _ = step(state, jax.random.split(k, trials))
+        bar.update(1)
+        if bool(jnp.all(state.done > 0)):
+            break
+    bar.close()
+    metrics = {k: np.asarray(v) for k, v in state.metrics.items()}
+    return metrics, trace
+
+
+def summarise(metrics: dict) -> dict:
+    ok = metrics["episode/success"] > 0
+    reasons = metrics["episode/exit_reason"].astype(int)
+    pick = (lambda v: float(np.mean(v[ok]))) if ok.any() else (lambda v: None)
+    return {
+        "success_rate": float(ok.mean()),
+        "mean_actions": pick(metrics["episode/actions"]),
+        "tl": pick(metrics["episode/tl"]),
+        "f_max": float(np.mean(metrics["episode/f_max"])),
+        "f_mean": float(np.mean(metrics["episode/f_mean"])),
+        "generation_reached": float(np.mean(metrics["episode/generation"])),
+        "exits": {EXIT_NAMES[i]: int(np.sum(reasons == i)) for i in np.unique(reasons)},
+        "trials": int(len(ok)),
+    }
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", default="default")
+    ap.add_argument("--task", default="UL5", help="UL5, UR5, LL5, LOBE:GEN[:RULE] or random")
+    ap.add_argument("--policy", default="explorer", choices=POLICIES)
+    ap.add_argument("--trials", type=int, default=80)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-actions", type=int, default=500)
+    ap.add_argument("--noise", type=float, default=ExplorerConfig.noise, help="explorer noise")
+    ap.add_argument("--out", default=None, help="video of trial 0 (.mp4 or .gif)")
+    ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    args = ap.parse_args(argv)
+    if args.trials < 1:
+        raise SystemExit("--trials must be at least 1")
+    if args.out and not args.out.lower().endswith((".mp4", ".gif")):
+        raise SystemExit(f"--out {args.out!r}: use a .mp4 or .gif file")
+    cfg = EnvConfig(case=args.case, task=args.task, max_actions=args.max_actions)
+    env = BronchoEnv(cfg)
+    policy = make_policy(env, args.policy, ExplorerConfig(noise=args.noise))
+    t0 = time.perf_counter()
+    metrics, trace = run_trials(
+        env, policy, args.trials, args.seed, record=bool(args.out), progress=not args.json
+    )
+    out = {
+        "case": args.case,
+        "task": args.task,
+        "policy": args.policy,
+        **summarise(metrics),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    if args.out:
+        from jaxbroncho.env.video import write_video
+
+        write_video(env, trace, args.out)
+        out["video"] = args.out
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

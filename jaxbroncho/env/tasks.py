@@ -1,0 +1,89 @@
+"""The targets an environment can draw, stacked for indexing under jit.
+
+A ``TaskTable`` holds T reference paths (T = 1 for a fixed task) padded to
+``MAX_PATH`` branches, with each path branch's centerline polyline, so the
+reward can find the current branch without leaving jit.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxbroncho.airways import LOBE_NAMES, Airway
+from jaxbroncho.airways.tasks import MIN_PATH_DIAMETER, reference_path, select_target, task_spec
+from jaxbroncho.env.config import RANDOM, EnvConfig
+
+
+@struct.dataclass
+class TaskTable:
+    """T stacked reference paths.
+
+    Attributes:
+      ends: (T, K, 3) float, m: g_k, end of the k-th path branch.
+      starts: (T, K, 3) float, m: start of the k-th path branch.
+      lines: (T, K, P, 3) float, m: centerline of the k-th path branch.
+      num: (T,) int32: branches on each path (target generation + 1).
+      target: (T, 3) float, m: target points.
+      length: (T,) float, m: reference path lengths.
+      branch: (T,) int32: target branch ids in the tree.
+    """
+
+    ends: jax.Array
+    starts: jax.Array
+    lines: jax.Array
+    num: jax.Array
+    target: jax.Array
+    length: jax.Array
+    branch: jax.Array
+
+    @property
+    def size(self) -> int:
+        return int(self.num.shape[0])
+
+
+def target_branches(airway: Airway, config: EnvConfig) -> list[int]:
+    """Target branch ids for the config's task (one, or all random candidates)."""
+    tree = airway.tree
+    if config.task != RANDOM:
+        return [select_target(tree, task_spec(config.task))]
+    gen, lobe = np.asarray(tree.generation), np.asarray(tree.lobe)
+    rad = np.asarray(tree.radius)
+    g0, g1 = config.random_generations
+    lobes = [LOBE_NAMES.index(name) for name in config.random_lobes]
+    ids = [
+        int(i)
+        for i in np.flatnonzero((gen >= g0) & (gen <= g1) & np.isin(lobe, lobes))
+        if min(2 * rad[j].min() for j in tree.ancestors(i)) >= MIN_PATH_DIAMETER
+    ]
+    if not ids:
+        raise ValueError(
+            f"no random targets in generations {config.random_generations} of "
+            f"{config.random_lobes} wide enough for the endoscope"
+        )
+    return ids
+
+
+def task_table(airway: Airway, branches: list[int]) -> TaskTable:
+    """Stack the reference paths to ``branches`` of ``airway``."""
+    pts = np.asarray(airway.tree.points)
+    rows = []
+    for b in branches:
+        path = reference_path(airway.tree, b)
+        ids = np.asarray(path.branches)
+        n = int(path.num)
+        lines = np.repeat(np.asarray(path.target)[None, None], len(ids), 0).repeat(pts.shape[1], 1)
+        lines[:n] = pts[ids[:n]]
+        rows.append((path.ends, path.starts, lines, path.num, path.target, path.length, b))
+    cols = list(zip(*rows, strict=True))
+    return TaskTable(
+        ends=jnp.stack([jnp.asarray(x) for x in cols[0]]),
+        starts=jnp.stack([jnp.asarray(x) for x in cols[1]]),
+        lines=jnp.asarray(np.stack(cols[2]), jnp.float32),
+        num=jnp.stack([jnp.asarray(x) for x in cols[3]]),
+        target=jnp.stack([jnp.asarray(x) for x in cols[4]]),
+        length=jnp.stack([jnp.asarray(x) for x in cols[5]]),
+        branch=jnp.asarray(cols[6], jnp.int32),
+    )

@@ -1,0 +1,23 @@
+import pytest
+
+from jaxbroncho import physics
+from jaxbroncho.airways import build_airway, get_case
+from jaxbroncho.env import BronchoEnv, EnvConfig
+from jaxbroncho.render import CameraConfig
+
+SMALL = dict(max_generation=4, grid_band=2e-3, cloud_points=3000)
+# A coarse robot and a tiny camera keep compilation short; the physics and the
+# renderer are tested at full size in their own suites.
+ROBOT = physics.RobotConfig(n_sheath=10, n_endo=4)
+CAMERA = CameraConfig(width=16, height=16, cone_tile=4)
+
+
+@pytest.fixture(scope="session")
+def small_airway_env():
+    return build_airway(get_case("default").replace(name="test-small", **SMALL))
+
+
+@pytest.fixture(scope="session")
+def env(small_airway_env):
+    cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=50)
+    return BronchoEnv(cfg, airway=small_airway_env, robot=ROBOT, camera=CAMERA)

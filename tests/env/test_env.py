@@ -1,0 +1,116 @@
+"""The environment: Brax contract and wrappers, observations, actions, failures, Gym."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
+
+from jaxbroncho.env import EnvConfig
+from jaxbroncho.env.bronchoscopy import BronchoEnv
+from jaxbroncho.env.config import EXIT_NUMERICAL
+from jaxbroncho.env.tasks import target_branches
+
+
+@pytest.fixture(scope="module")
+def jitted(env):
+    return jax.jit(env.reset), jax.jit(env.step)
+
+
+def test_reset_and_step_observations(env, jitted):
+    reset, step = jitted
+    s = reset(jax.random.PRNGKey(0))
+    frames = np.asarray(s.obs["pixels/frames"])
+    assert frames.shape == (3, 16, 16, 3) and frames.dtype == np.uint8
+    np.testing.assert_array_equal(frames[0], frames[2])  # first frame repeated
+    assert frames.max() > 0  # the camera sees the lit wall
+    assert s.obs["proprio"].shape == (24,)
+    s2 = step(s, jnp.int32(0))  # insert the sheath 3 mm
+    tip0 = np.asarray(s.pipeline_state.robot.nodes[-1])
+    tip1 = np.asarray(s2.pipeline_state.robot.nodes[-1])
+    assert np.linalg.norm(tip1 - tip0) == pytest.approx(3e-3, rel=0.1)
+    np.testing.assert_array_equal(np.asarray(s2.obs["pixels/frames"])[:2], frames[1:])
+    assert np.isfinite(float(s2.reward)) and float(s2.done) == 0.0
+    assert int(s2.pipeline_state.steps) == 1
+    assert float(s2.metrics["episode/tl"]) > 0
+
+
+def test_brax_wrappers(env):
+    wrapped = AutoResetWrapper(EpisodeWrapper(VmapWrapper(env), episode_length=3, action_repeat=1))
+    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    s = reset(jax.random.split(jax.random.PRNGKey(1), 2))
+    first = np.asarray(s.pipeline_state.robot.nodes)
+    for _ in range(3):
+        s = step(s, jnp.zeros(2, jnp.int32))
+    assert np.all(np.asarray(s.done) == 1) and np.all(np.asarray(s.info["truncation"]) == 1)
+    # Auto-reset restored the first pipeline state.
+    np.testing.assert_allclose(np.asarray(s.pipeline_state.robot.nodes), first, atol=1e-7)
+
+
+def test_action_validation(env, jitted):
+    _, step = jitted
+    s = env.reset(jax.random.PRNGKey(0))
+    for bad in (12, -1, 2.5, np.array([1, 2])):
+        with pytest.raises(ValueError, match="action"):
+            env.step(s, bad)
+    out = step(s, jnp.int32(40))  # traced: clipped and flagged
+    assert float(out.info["action_clipped"]) == 1.0
+
+
+def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
+    reset, step = jitted
+    s = reset(jax.random.PRNGKey(0))
+    broken = s.replace(pipeline_state=s.pipeline_state.replace(stiffness=jnp.full(2, jnp.nan)))
+    out = step(broken, jnp.int32(0))
+    assert float(out.done) == 1.0
+    assert int(out.pipeline_state.reason) == EXIT_NUMERICAL
+    assert float(out.info["truncation"]) == 1.0
+    assert np.isfinite(float(out.reward))
+    assert np.all(np.isfinite(np.asarray(out.obs["proprio"])))
+
+
+def test_prior_maps_actions_to_the_allowed_tube(env):
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    assert int(env.apply_prior(es, jnp.int32(8))) == 2  # endoscope bend -> sheath bend at gen 0
+    deep = es.replace(k=jnp.int32(3))
+    assert int(env.apply_prior(deep, jnp.int32(0))) == 6
+    assert np.asarray(env.allowed_actions(es)).tolist() == [True] * 6 + [False] * 6
+
+
+def test_random_target_mode(small_airway_env, env):
+    cfg = EnvConfig(task="random", random_generations=(2, 4), image_size=16, n_backbone=8)
+    branches = target_branches(small_airway_env, cfg)
+    assert len(branches) > 10
+    renv = BronchoEnv(cfg, airway=small_airway_env, robot=env.robot_config, camera=env.camera)
+    draws = {
+        int(jax.random.randint(k, (), 0, renv.tasks.size))
+        for k in jax.random.split(jax.random.PRNGKey(0), 20)
+    }
+    assert len(draws) > 5
+    with pytest.raises(ValueError, match="random_generations"):
+        EnvConfig(task="random", random_generations=(5, 2))
+
+
+def test_bad_config_values():
+    for kw, field in (
+        (dict(task="XX9"), "task"),
+        (dict(case="nope"), "case"),
+        (dict(force_exit=-1.0), "force_exit"),
+        (dict(max_actions=0), "max_actions"),
+        (dict(image_size=3), "image_size"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            EnvConfig(**kw)
+
+
+def test_gymnasium_adapter(env):
+    from jaxbroncho.env.gym import BronchoVectorEnv
+
+    venv = BronchoVectorEnv(env, num_envs=2, seed=0)
+    obs, _ = venv.reset()
+    assert venv.single_observation_space["frames"].contains(obs["frames"][0])
+    obs, rew, term, trunc, infos = venv.step(np.array([0, 6]))
+    assert obs["proprio"].shape == (2, 24) and rew.shape == (2,)
+    assert term.dtype == bool and trunc.dtype == bool and "final_obs" in infos
+    with pytest.raises(ValueError, match="actions"):
+        venv.step(np.array([0, 12]))

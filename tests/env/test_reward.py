@@ -1,0 +1,96 @@
+"""The paper's reward (Eq. 1-5), exits and path location, against hand values."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbroncho.env.config import (
+    EXIT_ANGLE,
+    EXIT_DISTANCE,
+    EXIT_FORCE,
+    EXIT_NONE,
+    EXIT_SUCCESS,
+    EnvConfig,
+)
+from jaxbroncho.env.reward import angle_between, locate, reward_and_exit
+
+CFG = EnvConfig(w_distance=10.0, w_angle=0.5)
+
+
+def call(
+    tip=(0, 0, -0.05),
+    robot_dir=(0, 0, -1),
+    branch_dir=(0, 0, -1),
+    goal=(0, 0, -0.06),
+    target=(0, 0, -0.2),
+    force=0.0,
+    dist=0.0,
+    cfg=CFG,
+):
+    f = lambda *a: jnp.asarray(a[0], jnp.float32)  # noqa: E731
+    return reward_and_exit(
+        cfg,
+        f(tip),
+        f(robot_dir),
+        f(branch_dir),
+        f(goal),
+        f(target),
+        jnp.float32(force),
+        jnp.float32(dist),
+    )
+
+
+def test_distance_and_angle_terms():
+    r, reason, t = call(robot_dir=(0, 1, -1))
+    angle = math.pi / 4
+    assert float(t["r_d"]) == pytest.approx(-0.01, rel=1e-5)
+    assert float(t["r_a"]) == pytest.approx(-(math.exp(angle / math.pi) - 1), rel=1e-5)
+    assert int(reason) == EXIT_NONE
+    assert float(r) == pytest.approx(10 * -0.01 + 0.5 * float(t["r_a"]), rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kw, reason, bonus",
+    [
+        (dict(force=5.0), EXIT_FORCE, -20.0),
+        (dict(robot_dir=(0, 0, 1)), EXIT_ANGLE, -20.0),
+        (dict(dist=0.05), EXIT_DISTANCE, -20.0),
+        (dict(target=(0, 0.005, -0.05)), EXIT_SUCCESS, 10.0),
+    ],
+)
+def test_exits_and_success(kw, reason, bonus):
+    r, got, t = call(**kw)
+    assert int(got) == reason
+    base = 10 * float(t["r_d"]) + 0.5 * float(t["r_a"])
+    assert float(r) == pytest.approx(base + bonus, rel=1e-5)
+
+
+def test_angle_between_is_safe():
+    g = jax.grad(lambda u: angle_between(u, jnp.array([0.0, 0.0, 1.0])))(jnp.array([0.0, 0, 1]))
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert float(angle_between(jnp.array([1.0, 0, 0]), jnp.array([-1.0, 0, 0]))) == pytest.approx(
+        math.pi, abs=1e-3
+    )
+
+
+def test_locate_advances_and_measures_distance():
+    # A path of three straight branches along -z, x, then -z again.
+    lines = jnp.array(
+        [
+            [[0, 0, 0], [0, 0, -0.05]],
+            [[0, 0, -0.05], [0.03, 0, -0.05]],
+            [[0.03, 0, -0.05], [0.03, 0, -0.08]],
+            [[0.03, 0, -0.08], [0.03, 0, -0.08]],  # padding
+        ],
+        jnp.float32,
+    )
+    k, d = locate(jnp.array([0.001, 0, -0.02]), lines, jnp.int32(3), jnp.int32(0))
+    assert int(k) == 0 and float(d) == pytest.approx(0.001, rel=1e-4)
+    k, d = locate(jnp.array([0.02, 0.002, -0.05]), lines, jnp.int32(3), k)
+    assert int(k) == 1 and float(d) == pytest.approx(0.002, rel=1e-4)
+    # Back in the first branch: k stays (the reward keeps pulling deeper).
+    k, _ = locate(jnp.array([0.0, 0, -0.01]), lines, jnp.int32(3), k)
+    assert int(k) == 1
