@@ -59,8 +59,8 @@ def load_scene(case: str = "default", spacing: float = RENDER_SPACING, **overrid
     """
     cfg = get_case(case)
     if overrides:
-        cfg = cfg.replace(name=f"{case}-render-{abs(hash(tuple(sorted(overrides.items()))))}",
-                          **overrides)
+        tag = "-".join(f"{k}={v}" for k, v in sorted(overrides.items()))
+        cfg = cfg.replace(name=f"{case}-{tag}", **overrides)
     airway = build_airway(cfg)
     field = render_grid_from_sdf(airway.grid, spacing=spacing, layout="cells")
     return Scene(airway=airway, grid=airway.grid, field=field)
