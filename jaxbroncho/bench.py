@@ -22,9 +22,11 @@ def bench_physics(args) -> dict:
 
     JAX: one jitted ``vmap(step)`` over the batch per env step (warm-started
     Newton to the residual tolerance, contact against the SDF), timed over
-    ``--steps`` env steps after a compile step. Peer: ``physics.peer``, one
-    catheter on one thread, each env step = one action + 200 implicit 1 ms
-    MuJoCo steps (run to rest), timed over the same number of actions.
+    ``--steps`` env steps after a compile step and ``--warmup`` untimed steps
+    (so the robots are inside the airway, many of them touching the wall).
+    Peer: ``physics.peer``, one catheter on one thread, each env step = one
+    action + 200 implicit 1 ms MuJoCo steps (run to rest), timed over the same
+    number of actions.
     """
     from jaxbroncho.physics import RobotConfig, init_state, make_model, step
     from jaxbroncho.physics.peer import bench_peer
@@ -36,10 +38,16 @@ def bench_physics(args) -> dict:
     s0 = jax.jit(init_state)(model, grid, entry, entry_dir)
     states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (args.batch,) + x.shape), s0)
     f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
-    acts = random_actions(jax.random.PRNGKey(0), (args.steps + 1, args.batch))
+    acts = random_actions(jax.random.PRNGKey(0), (args.warmup + args.steps + 1, args.batch))
     t = time.perf_counter()
     states = jax.block_until_ready(f(model, grid, states, acts[0], entry, entry_dir))
     compile_s = time.perf_counter() - t
+    # Untimed warm-up steps carry the robots from the entry, where nothing
+    # touches, into the airway, so the timed steps see contact.
+    for i in range(1, args.warmup + 1):
+        states = f(model, grid, states, acts[i], entry, entry_dir)
+    in_contact = float(jnp.mean(jnp.max(states.contact_force, -1) > 0))
+    acts = acts[args.warmup:]
     t = time.perf_counter()
     conv = []
     for i in range(1, args.steps + 1):
@@ -63,8 +71,13 @@ def bench_physics(args) -> dict:
         "ratio": per_s / peer["peer_per_s"],
         "airway": name,
         "steps": args.steps,
+        "warmup_steps": args.warmup,
+        "in_contact_fraction": in_contact,
+        "stalled_fraction": float(jnp.mean(states.stalled)),
+        "mean_iterations": float(jnp.mean(states.iterations)),
         "converged_fraction": float(jnp.mean(jnp.stack(conv))),
-        "jax_stepping": "jit(vmap(step)) per env step; Newton to tolerance, <= max_iters",
+        "jax_stepping": "jit(vmap(step)) per env step; Newton to tolerance with the "
+                        "actuator stall search, <= max_iters iterations in all",
         "peer_stepping": f"1 thread; per action mj_step x {peer['peer_substeps']} (1 ms, "
                          "implicitfast) to rest",
         "peer_max_qvel_after_step": peer["peer_max_qvel_after_step"],
@@ -78,7 +91,14 @@ def bench_render(args) -> dict:
     return run(args.batch)
 
 
-COMMANDS = {"physics": bench_physics, "render": bench_render}
+def bench_env(args) -> dict:
+    """Full environment steps per second (``jaxbroncho.env.bench``)."""
+    from jaxbroncho.env.bench import bench_env as run
+
+    return run(args.batch, args.steps)
+
+
+COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env}
 
 
 def main(argv=None):
@@ -86,6 +106,8 @@ def main(argv=None):
     ap.add_argument("what", choices=sorted(COMMANDS))
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=5, help="timed env steps (physics)")
+    ap.add_argument("--warmup", type=int, default=20,
+                    help="untimed env steps before timing (physics)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
     out = COMMANDS[args.what](args)

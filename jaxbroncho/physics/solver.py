@@ -44,8 +44,9 @@ from jaxbroncho.physics.config import RobotModel
 from jaxbroncho.physics.state import RobotState
 from jaxbroncho.physics.wall import contact_forces, gaps
 
-_ALPHAS = (1.0, 0.5, 0.2)
+_ALPHAS = (1.0, 0.2, 0.04)
 _FRACTIONS = (1.0, 0.5, 0.25, 0.0)  # stall search: tried parts of an actuation change
+_EARLY_OVER = 4.0  # stall search: reject a trial whose iterate exceeds this x the limit
 _MU_MIN, _MU_START, _MU_MAX = 1e-4, 1e-2, 1e4  # Marquardt damping (relative to the diagonal)
 
 
@@ -218,7 +219,7 @@ class _Problem:
         pick = jnp.where(jnp.any(armijo), jnp.argmax(armijo), by_merit)
         alpha = alphas[pick]
         accept = ok & (jnp.any(armijo) | (merits[by_merit] < jnp.sum(rv * rv))) & ~done
-        mu_next = jnp.where(accept, jnp.where(pick == 0, mu * 0.3, mu), mu * 10.0)
+        mu_next = jnp.where(accept, jnp.where(pick == 0, mu * 0.1, mu), mu * 10.0)
         mu_next = jnp.clip(mu_next, _MU_MIN, _MU_MAX)
         fmax = jnp.max(model.contact_stiffness * jnp.maximum(phi, 0.0))
         return jnp.where(accept, theta + alpha * d, theta), done, mu_next, fmax
@@ -290,8 +291,13 @@ def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax
         _, prob = problem(k)
         new, conv, mu, fmax = prob.newton_step(theta, mu)
         accept = conv & ((fmax <= limit) | (k == last))
-        reject = ~accept & (k < last) & ((conv & (fmax > limit)) | (it + 1 >= model.trial_iters))
-        k_next = jnp.where(reject, k + 1, k)
+        # A trial whose iterate loads the wall far past the limit after two
+        # iterations will not come back under it: give up on it early.
+        over = (fmax > limit) & (conv | ((it >= 2) & (fmax > _EARLY_OVER * limit)))
+        # Keep the last iteration of the budget for fraction 0 (no move).
+        out_of_budget = total + 2 >= model.max_iters
+        reject = ~accept & (k < last) & (over | (it + 1 >= model.trial_iters) | out_of_budget)
+        k_next = jnp.where(reject & out_of_budget, last, jnp.where(reject, k + 1, k))
         theta_next = jnp.where(accept, theta, jnp.where(reject, guess(k_next), new))
         mu_next = jnp.where(reject, jnp.asarray(_MU_START, dt), mu)
         it_next = jnp.where(reject, 0, it + 1)
