@@ -1,9 +1,10 @@
 """``python -m jaxbroncho.main``: the main job on the default small config.
 
-What ``bash scripts/run.sh`` runs. It grows the default anatomy, writes its
-picture, mesh and morphometry report under ``out/``, and then runs each later
-stage of the pipeline that is installed (rendering, the environment, training),
-so the command stays the same as the project grows.
+What ``bash scripts/run.sh`` runs. It grows the default anatomy and writes its
+picture, mesh and morphometry report under ``out/``, then drives the robot
+towards the UL5 target with the scripted explorer and writes a video and the
+paper's metrics. Training joins this job when the agents land; the command
+stays the same.
 """
 
 from __future__ import annotations
@@ -16,8 +17,12 @@ from pathlib import Path
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="default", help="airway case")
+    ap.add_argument("--task", default="UL5", help="navigation task of the rollout")
+    ap.add_argument("--trials", type=int, default=4, help="explorer trials")
     ap.add_argument("--out", default="out", help="output folder")
     args = ap.parse_args(argv)
+    if args.trials < 1:
+        raise SystemExit("--trials must be at least 1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -26,10 +31,8 @@ def main(argv=None) -> None:
     from jaxbroncho.airways.report import airway_report
     from jaxbroncho.airways.show import draw_tree
 
-    print(
-        f"[1/2] airway '{args.case}': growing the tree and baking its SDF "
-        "(cached after the first run)"
-    )
+    print(f"[1/2] airway '{args.case}': growing the tree and baking its SDF "
+          "(a few minutes the first time, cached after)")
     airway = build_airway(get_case(args.case))
     draw_tree(airway, str(out / "tree.png"))
     mesh = airway.mesh()
@@ -39,17 +42,21 @@ def main(argv=None) -> None:
     (out / "airway_report.json").write_text(json.dumps(report, indent=1))
     print(f"      wrote {out / 'tree.png'}, {out / 'tree.stl'}, {out / 'airway_report.json'}")
 
-    print("[2/2] later stages (rendering, environment, training) are not installed yet")
-    print(
-        json.dumps(
-            {
-                "case": args.case,
-                "branches": report["branches"],
-                "max_generation": report["max_generation"],
-                "tasks": report["tasks"],
-            }
-        )
-    )
+    from jaxbroncho.env import BronchoEnv, EnvConfig
+    from jaxbroncho.env.rollout import make_policy, run_trials, summarise
+    from jaxbroncho.env.video import write_video
+
+    print(f"[2/2] environment: the scripted explorer on {args.task}, {args.trials} trials "
+          "(compiles first, a minute or two)")
+    env = BronchoEnv(EnvConfig(case=args.case, task=args.task), airway=airway)
+    metrics, trace = run_trials(env, make_policy(env, "explorer"), args.trials, record=True)
+    summary = {"case": args.case, "task": args.task, "policy": "explorer", **summarise(metrics)}
+    video = out / f"{args.task.lower().replace(':', '_')}.gif"
+    write_video(env, trace, str(video))
+    (out / "rollout.json").write_text(json.dumps(summary, indent=1))
+    print(f"      wrote {video}, {out / 'rollout.json'}")
+    print(json.dumps({"branches": report["branches"], "max_generation": report["max_generation"],
+                      **summary}))
 
 
 if __name__ == "__main__":

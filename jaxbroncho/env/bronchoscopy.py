@@ -34,7 +34,7 @@ from jaxbroncho.env.config import (
 )
 from jaxbroncho.env.reward import locate, reward_and_exit
 from jaxbroncho.env.tasks import TaskTable, target_branches, task_table
-from jaxbroncho.render import CameraConfig, render
+from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
 
 NUM_ACTIONS = physics.NUM_ACTIONS
 SHEATH_ACTIONS = 6  # actions 0..5 drive the sheath, 6..11 the endoscope
@@ -99,6 +99,8 @@ class BronchoEnv(Env):
         )
         self.tasks: TaskTable = task_table(self.airway, target_branches(self.airway, config))
         self.grid = self.airway.grid
+        # The renderer's own compact copy of the SDF (cache-friendly, float16).
+        self.field = render_grid_from_sdf(self.grid, layout="cells")
         self.entry = self.airway.entry
         self.entry_dir = self.airway.entry_dir
 
@@ -250,7 +252,7 @@ class BronchoEnv(Env):
 
     def _frame(self, model, robot) -> jax.Array:
         pos, rot = physics.tip_pose(model, robot)
-        rgb, _ = render(self.camera, self.grid, pos, rot)
+        rgb, _ = render(self.camera, self.field, pos, rot)
         rgb = jnp.where(jnp.isfinite(rgb), rgb, 0.0)
         return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 

@@ -39,6 +39,8 @@ class ExplorerConfig:
     back_distance: distance from the path above which it retracts if the aim
       point lies behind the tip [m].
     noise: probability of a uniformly random action instead [-].
+    recover_retract: after a stalled command, probability of retracting (else a
+      random bend of the active tube) [-].
     """
 
     lookahead: float = 20e-3
@@ -46,6 +48,7 @@ class ExplorerConfig:
     back_force: float = 1.5
     back_distance: float = 8e-3
     noise: float = 0.05
+    recover_retract: float = 0.5
 
     def __post_init__(self):
         for name, lo, hi in (
@@ -54,6 +57,7 @@ class ExplorerConfig:
             ("back_force", 0.0, 1e3),
             ("back_distance", 1e-4, 0.2),
             ("noise", 0.0, 1.0),
+            ("recover_retract", 0.0, 1.0),
         ):
             v = getattr(self, name)
             if not lo <= v <= hi:
@@ -103,11 +107,15 @@ def explorer_action(
     move = jnp.where(pushed | lost, RETRACT, move)
     tube = jnp.where(es.k < PRIOR_GENERATION, 0, SHEATH_ACTIONS)
     action = tube + move
-    k_noise, k_act = jax.random.split(key)
+    k_noise, k_act, k_rec, k_pick = jax.random.split(key, 4)
     random_action = jax.random.randint(k_act, (), 0, SHEATH_ACTIONS) + tube
-    return jnp.where(jax.random.uniform(k_noise) < cfg.noise, random_action, action).astype(
-        jnp.int32
-    )
+    # Blocked by the wall (the actuators stalled on the last command): back off
+    # or bend, at random, as a person jiggles a stuck scope.
+    bend_any = jax.random.randint(k_pick, (), BENDX_POS, BENDY_NEG + 1)
+    recovery = tube + jnp.where(jax.random.uniform(k_rec) < cfg.recover_retract, RETRACT, bend_any)
+    action = jnp.where(es.robot.stalled, recovery, action)
+    explore = jax.random.uniform(k_noise) < cfg.noise
+    return jnp.where(explore, random_action, action).astype(jnp.int32)
 
 
 def random_action(env: BronchoEnv, es: EnvState, key: jax.Array) -> jax.Array:

@@ -1,0 +1,57 @@
+"""The explorer's geometry and the bending convention it relies on."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbroncho import physics
+from jaxbroncho.env.explorer import (
+    BENDX_POS,
+    BENDY_POS,
+    ExplorerConfig,
+    aim_point,
+    explorer_action,
+)
+
+
+def test_aim_point_walks_along_the_path():
+    lines = jnp.array([
+        [[0, 0, 0], [0, 0, -0.05]],
+        [[0, 0, -0.05], [0.03, 0, -0.05]],
+        [[0.03, 0, -0.05], [0.03, 0, -0.05]],  # padding
+    ], jnp.float32)
+    aim = aim_point(lines, jnp.int32(2), jnp.array([0.002, 0.0, -0.04]), 0.02)
+    np.testing.assert_allclose(np.asarray(aim), [0.01, 0.0, -0.05], atol=1e-6)
+    end = aim_point(lines, jnp.int32(2), jnp.array([0.029, 0.0, -0.05]), 0.02)
+    np.testing.assert_allclose(np.asarray(end), [0.03, 0.0, -0.05], atol=1e-6)
+
+
+@pytest.mark.parametrize("offset, column", [(BENDX_POS, 0), (BENDY_POS, 1)])
+def test_bend_actions_turn_the_tip_towards_their_axis(offset, column):
+    model = physics.make_model(physics.RobotConfig(n_sheath=10, n_endo=4))
+    grid = physics.free_space_grid()
+    entry, down = jnp.zeros(3), jnp.array([0.0, 0.0, -1.0])
+    s0 = physics.init_state(model, grid, entry, down)
+    _, r0 = physics.tip_pose(model, s0)
+    for action in (offset, offset + 6):  # sheath, then endoscope
+        s1 = physics.step(model, grid, s0, jnp.int32(action), entry, down)
+        _, r1 = physics.tip_pose(model, s1)
+        turn = np.asarray(r0).T @ np.asarray(r1[:, 2] - r0[:, 2])
+        assert turn[column] > 0.02 and abs(turn[1 - column]) < 1e-3 * turn[column] + 1e-6
+
+
+def test_explorer_inserts_when_aligned_and_bends_otherwise(env):
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    quiet = ExplorerConfig(noise=0.0)
+    act = int(explorer_action(env, es, jax.random.PRNGKey(0), quiet))
+    assert act == 0  # straight down the trachea: insert the sheath
+    # Pretend the path turns sharply: the explorer bends the sheath instead.
+    t = env.tasks
+    bent = t.lines.at[:, 0, 1:].set(t.lines[:, 0, :1] + jnp.array([0.03, 0.0, -0.005]))
+    env2 = type(env).__new__(type(env))
+    env2.__dict__.update(env.__dict__, tasks=t.replace(lines=bent))
+    act = int(explorer_action(env2, es, jax.random.PRNGKey(0), quiet))
+    assert act in range(2, 6)
+    with pytest.raises(ValueError, match="noise"):
+        ExplorerConfig(noise=2.0)
