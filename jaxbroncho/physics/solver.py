@@ -186,7 +186,7 @@ class _Problem:
         """One Levenberg-Marquardt-damped Newton step.
 
         Returns (new theta, converged at theta, next damping, () largest
-        contact force at theta in N). A step is taken only if it lowers
+        contact force at theta in N, () max |r| at theta in N m). A step is taken only if it lowers
         |r|^2; otherwise the damping grows tenfold.
         """
         model = self.model
@@ -222,7 +222,7 @@ class _Problem:
         mu_next = jnp.where(accept, jnp.where(pick == 0, mu * 0.1, mu), mu * 10.0)
         mu_next = jnp.clip(mu_next, _MU_MIN, _MU_MAX)
         fmax = jnp.max(model.contact_stiffness * jnp.maximum(phi, 0.0))
-        return jnp.where(accept, theta + alpha * d, theta), done, mu_next, fmax
+        return jnp.where(accept, theta + alpha * d, theta), done, mu_next, fmax, res
 
     def newton(self, theta0):
         """Iterate to the tolerance: (theta, () int32 iterations that moved the rod)."""
@@ -233,7 +233,7 @@ class _Problem:
 
         def body(c):
             theta, it, _, mu = c
-            new, done, mu, _ = self.newton_step(theta, mu)
+            new, done, mu, _, _ = self.newton_step(theta, mu)
             return new, it + (~done).astype(jnp.int32), done, mu
 
         dt = theta0.dtype
@@ -267,6 +267,12 @@ def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax
         the inputs).
       theta: (N, 2) rad, the shape found (a warm start for ``equilibrium``).
       iterations: () int32, Newton iterations spent.
+      converged: () bool, the accepted shape met the tolerance.
+      residual: () float, N m, max |r| of the last shape evaluated (the
+        accepted one when ``converged``). It is returned rather than
+        re-evaluated: with contact stiffness 2e4 N/m the float32 rounding of
+        positions (~1e-8 m) moves r by ~1e-5 N m between two evaluations of
+        the same shape, the size of ``tol``.
     """
     dt = state.theta.dtype
     prev, cmd = state.solved_actuation, state.actuation
@@ -279,17 +285,20 @@ def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax
         return lay, _Problem(model, grid, lay, entry, base, tip_force)
 
     def guess(k):
+        # Fraction 0 is the previous layout: start exactly at the previous
+        # shape (remapping it would add rounding that can exceed tol).
         lay, _ = problem(k)
-        return rod.remap(state.theta, state.rest, state.arc, lay)
+        return jnp.where(fracs[k] == 0.0, state.theta,
+                         rod.remap(state.theta, state.rest, state.arc, lay))
 
     def cond(c):
-        _, _, _, total, _, done = c
+        _, _, _, total, _, done, _ = c
         return (total < model.max_iters) & ~done
 
     def body(c):
-        theta, k, it, total, mu, _ = c
+        theta, k, it, total, mu, _, _ = c
         _, prob = problem(k)
-        new, conv, mu, fmax = prob.newton_step(theta, mu)
+        new, conv, mu, fmax, res = prob.newton_step(theta, mu)
         accept = conv & ((fmax <= limit) | (k == last))
         # A trial whose iterate loads the wall far past the limit after two
         # iterations will not come back under it: give up on it early.
@@ -301,12 +310,13 @@ def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax
         theta_next = jnp.where(accept, theta, jnp.where(reject, guess(k_next), new))
         mu_next = jnp.where(reject, jnp.asarray(_MU_START, dt), mu)
         it_next = jnp.where(reject, 0, it + 1)
-        return theta_next, k_next, it_next, total + (~accept).astype(jnp.int32), mu_next, accept
+        return (theta_next, k_next, it_next, total + (~accept).astype(jnp.int32), mu_next,
+                accept, res)
 
     init = (guess(0), jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
-            jnp.array(False))
-    theta, k, _, total, _, _ = jax.lax.while_loop(cond, body, init)
-    return fracs[k], theta, total
+            jnp.array(False), jnp.asarray(jnp.inf, dt))
+    theta, k, _, total, _, done, res = jax.lax.while_loop(cond, body, init)
+    return fracs[k], theta, total, done, res
 
 
 def equilibrium(model: RobotModel, grid: SDFGrid, lay: rod.Layout, theta0: jax.Array,
@@ -365,16 +375,14 @@ def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
     tip_force = jnp.zeros(3, dt) if tip_force is None else jnp.asarray(tip_force, dt)
     entry, entry_dir = jnp.asarray(entry, dt), jnp.asarray(entry_dir, dt)
     base = rod.base_frame(entry_dir)
-    frac, theta0, it = stall_search(model, grid, state, entry, base, tip_force)
+    frac, theta0, it, done, residual = stall_search(model, grid, state, entry, base, tip_force)
     act = _lerp(state.solved_actuation, state.actuation, frac)
     lay = rod.layout(model, act)
     theta, _, prob = equilibrium(model, grid, lay, theta0, entry, entry_dir, tip_force,
                                  iterate=False)
-    kin, phi, _, _, w, r = prob._eval(theta)
-    residual = jnp.max(jnp.abs(r))
-    tolerance = prob.tolerance(w)
+    kin, phi, _, _, _, r = prob._eval(theta)
     finite = (jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(kin.nodes))
-              & jnp.isfinite(residual))
+              & jnp.all(jnp.isfinite(r)))
     new = state.replace(
         actuation=act,
         solved_actuation=act,
@@ -387,7 +395,7 @@ def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
         penetration=jnp.maximum(jnp.max(phi), 0.0),
         residual=residual,
         iterations=it,
-        converged=finite & (residual <= tolerance),
+        converged=finite & done,
         nonfinite=~finite,
         stalled=frac < 1.0,
     )
