@@ -41,6 +41,10 @@ class ExplorerConfig:
     noise: probability of a uniformly random action instead [-].
     recover_retract: after a stalled command, probability of retracting (else a
       random bend of the active tube) [-].
+    handover: endoscope extension past its initial value beyond which the
+      endoscope leads even before generation 3 (after the sheath jammed) [m].
+    follow: fraction of the endoscope's extension range past which forward
+      moves advance the sheath (with the endoscope) instead [-].
     """
 
     lookahead: float = 20e-3
@@ -49,6 +53,8 @@ class ExplorerConfig:
     back_distance: float = 8e-3
     noise: float = 0.05
     recover_retract: float = 0.5
+    handover: float = 5e-3
+    follow: float = 0.5
 
     def __post_init__(self):
         for name, lo, hi in (
@@ -58,6 +64,8 @@ class ExplorerConfig:
             ("back_distance", 1e-4, 0.2),
             ("noise", 0.0, 1.0),
             ("recover_retract", 0.0, 1.0),
+            ("handover", 0.0, 0.1),
+            ("follow", 0.0, 1.0),
         ):
             v = getattr(self, name)
             if not lo <= v <= hi:
@@ -105,14 +113,24 @@ def explorer_action(
     # Off the path and pointing away from it: back off rather than push on.
     lost = (path_dist > cfg.back_distance) & (err > 0.5 * jnp.pi)
     move = jnp.where(pushed | lost, RETRACT, move)
-    tube = jnp.where(es.k < PRIOR_GENERATION, 0, SHEATH_ACTIONS)
+    # The sheath leads to generation 3 (the convenience prior), unless it has
+    # jammed: once the endoscope has been pushed out past the sheath, it leads.
+    endo_out = es.robot.actuation.extension > env.robot_config.extension_init + cfg.handover
+    endo = (es.k >= PRIOR_GENERATION) | endo_out
+    tube = jnp.where(endo, SHEATH_ACTIONS, 0)
     action = tube + move
+    # The sheath follows a far-extended endoscope: insert it while aligned, so
+    # the endoscope's limited extension is not spent before the target.
+    far_out = es.robot.actuation.extension > cfg.follow * env.robot_config.extension_max
+    action = jnp.where(endo & far_out & (move == INSERT), INSERT, action)
     k_noise, k_act, k_rec, k_pick = jax.random.split(key, 4)
     random_action = jax.random.randint(k_act, (), 0, SHEATH_ACTIONS) + tube
     # Blocked by the wall (the actuators stalled on the last command): back off
     # or bend, at random, as a person jiggles a stuck scope.
     bend_any = jax.random.randint(k_pick, (), BENDX_POS, BENDY_NEG + 1)
     recovery = tube + jnp.where(jax.random.uniform(k_rec) < cfg.recover_retract, RETRACT, bend_any)
+    # A jammed sheath hands over to the endoscope.
+    recovery = jnp.where(endo, recovery, SHEATH_ACTIONS + INSERT)
     action = jnp.where(es.robot.stalled, recovery, action)
     explore = jax.random.uniform(k_noise) < cfg.noise
     return jnp.where(explore, random_action, action).astype(jnp.int32)
