@@ -115,6 +115,26 @@ def _lift(v: np.ndarray, deg: float) -> np.ndarray:
     return math.cos(a) * v + math.sin(a) * side
 
 
+# Central airways template (metres, degrees from -z and azimuth from +x):
+# name, theta, phi, length, diameter, territory lobes. Right main bronchus
+# short, wide and steep; left long, narrow and flat (ANATOMY.md).
+_MAIN_BRONCHI = (
+    ("RMB", 25.0, 185.0, 0.025, 14e-3, (RUL, RML, RLL)),
+    ("LMB", 45.0, -5.0, 0.05, 11e-3, (LUL, LLL)),
+)
+# Lobar bronchi: name, parent, generation, lobe label, territory lobes,
+# template direction, template weight, length, diameter, upper lobe (lifted).
+# The upper-lobe bronchi point up and out, at a sharp angle to their parent.
+_LOBAR = (
+    ("RUL", "RMB", 2, RUL, (RUL,), (110.0, 175.0), 0.5, 0.016, 8.0e-3, True),
+    ("BI", "RMB", 2, CENTRAL, (RML, RLL), (10.0, 200.0), 0.6, 0.022, 10.0e-3, False),
+    ("RML", "BI", 3, RML, (RML,), (60.0, 120.0), 0.3, 0.014, 5.6e-3, False),
+    ("RLL", "BI", 3, RLL, (RLL,), (15.0, 240.0), 0.3, 0.012, 7.5e-3, False),
+    ("LUL", "LMB", 2, LUL, (LUL,), (100.0, 30.0), 0.5, 0.014, 8.5e-3, True),
+    ("LLL", "LMB", 2, LLL, (LLL,), (25.0, -60.0), 0.3, 0.014, 8.5e-3, False),
+)
+
+
 class _Grower:
     def __init__(self, cfg: AirwayConfig):
         self.cfg = cfg
@@ -210,6 +230,7 @@ class _Grower:
         def dj():
             return float(np.exp(rng.normal(0.0, 0.05)))
 
+        # The trachea and main bronchi: fixed anatomical directions.
         tr = self.add(
             np.zeros(3),
             _jitter(np.array([0, 0, -1.0]), 2.0, rng),
@@ -221,94 +242,33 @@ class _Grower:
             np.arange(len(self.cloud)),
             check=False,
         )
-        carina = self.branches[tr].end
-        rmb = self.add(
-            carina,
-            _jitter(_direction(25, 185), jit * 0.5, rng),
-            0.025 * s * dj(),
-            14e-3 * ds * dj(),
-            1,
-            CENTRAL,
-            tr,
-            members(RUL, RML, RLL),
-            check=False,
-        )
-        lmb = self.add(
-            carina,
-            _jitter(_direction(45, -5), jit * 0.5, rng),
-            0.05 * s * dj(),
-            11e-3 * ds * dj(),
-            1,
-            CENTRAL,
-            tr,
-            members(LUL, LLL),
-            check=False,
-        )
-        lift = cfg.upper_lift_deg
-        e = self.branches[rmb].end
-        rul = self.add(
-            e,
-            _lift(toward(e, members(RUL), _direction(110, 175), 0.5), lift),
-            0.016 * s * dj(),
-            8.0e-3 * ds * dj(),
-            2,
-            RUL,
-            rmb,
-            members(RUL),
-        )
-        bi = self.add(
-            e,
-            toward(e, members(RML, RLL), _direction(10, 200), 0.6),
-            0.022 * s * dj(),
-            10.0e-3 * ds * dj(),
-            2,
-            CENTRAL,
-            rmb,
-            members(RML, RLL),
-        )
-        e = self.branches[bi].end
-        self.add(
-            e,
-            toward(e, members(RML), _direction(60, 120), 0.3),
-            0.014 * s * dj(),
-            5.6e-3 * ds * dj(),
-            3,
-            RML,
-            bi,
-            members(RML),
-        )
-        self.add(
-            e,
-            toward(e, members(RLL), _direction(15, 240), 0.3),
-            0.012 * s * dj(),
-            7.5e-3 * ds * dj(),
-            3,
-            RLL,
-            bi,
-            members(RLL),
-        )
-        e = self.branches[lmb].end
-        lul = self.add(
-            e,
-            _lift(toward(e, members(LUL), _direction(100, 30), 0.5), lift),
-            0.014 * s * dj(),
-            8.5e-3 * ds * dj(),
-            2,
-            LUL,
-            lmb,
-            members(LUL),
-        )
-        self.add(
-            e,
-            toward(e, members(LLL), _direction(25, -60), 0.3),
-            0.014 * s * dj(),
-            8.5e-3 * ds * dj(),
-            2,
-            LLL,
-            lmb,
-            members(LLL),
-        )
-        del rul, lul
+        made = {"trachea": tr}
+        for name, theta, phi, length, diameter, lobes in _MAIN_BRONCHI:
+            made[name] = self.add(
+                self.branches[tr].end,
+                _jitter(_direction(theta, phi), jit * 0.5, rng),
+                length * s * dj(),
+                diameter * ds * dj(),
+                1,
+                CENTRAL,
+                tr,
+                members(*lobes),
+                check=False,
+            )
+        # Lobar bronchi: towards their territory, blended with the template.
+        for name, parent, gen, lobe, lobes, (theta, phi), weight, length, diameter, upper in _LOBAR:
+            e = self.branches[made[parent]].end
+            v = toward(e, members(*lobes), _direction(theta, phi), weight)
+            made[name] = self.add(
+                e,
+                _lift(v, cfg.upper_lift_deg) if upper else v,
+                length * s * dj(),
+                diameter * ds * dj(),
+                gen,
+                lobe,
+                made[parent],
+                members(*lobes),
+            )
 
         queue = [i for i, b in enumerate(self.branches) if b.lobe != CENTRAL]
         while queue:
