@@ -127,7 +127,7 @@ class BronchoEnv(Env):
         task = jax.random.randint(k_task, (), 0, self.tasks.size)
         j = self.config.stiffness_jitter
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
-        model = self._model(stiffness)
+        model = self.robot_model(stiffness)
         robot = physics.init_state(model, self.grid, self.entry, self.entry_dir)
         frame = self._frame(model, robot)
         zero = jnp.zeros(())
@@ -164,7 +164,7 @@ class BronchoEnv(Env):
         action, clipped = self.check_action(action)
         cfg = self.config
         es: EnvState = state.pipeline_state
-        model = self._model(es.stiffness)
+        model = self.robot_model(es.stiffness)
         if cfg.prior:
             action = self.apply_prior(es, action)
         tip_before = physics.tip_pose(model, es.robot)[0]
@@ -244,7 +244,8 @@ class BronchoEnv(Env):
         base = action % SHEATH_ACTIONS
         return jnp.where(es.k < PRIOR_GENERATION, base, base + SHEATH_ACTIONS)
 
-    def _model(self, stiffness: jax.Array) -> physics.RobotModel:
+    def robot_model(self, stiffness: jax.Array) -> physics.RobotModel:
+        """The robot model with Young's moduli scaled by ``stiffness`` (2,) (sheath, endoscope)."""
         rc = self.robot_config
         return physics.with_youngs_moduli(
             self.model, rc.sheath_E * stiffness[0], rc.endo_E * stiffness[1], rc

@@ -92,7 +92,7 @@ def explorer_action(
     env: BronchoEnv, es: EnvState, key: jax.Array, cfg: ExplorerConfig = ExplorerConfig()
 ) -> jax.Array:
     """The explorer's action for one environment state; () int32."""
-    model = env._model(es.stiffness)
+    model = env.robot_model(es.stiffness)
     tip, rot = physics.tip_pose(model, es.robot)
     t = env.tasks
     aim = aim_point(t.lines[es.task], t.num[es.task], tip, cfg.lookahead)
