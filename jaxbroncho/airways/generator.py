@@ -59,9 +59,6 @@ class _Branch:
         v = self.end - self.start
         return v / np.linalg.norm(v)
 
-    @property
-    def length(self) -> float:
-        return float(np.linalg.norm(self.end - self.start))
 
 
 def _lung_cloud(cfg: AirwayConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,7 @@ airways -> physics -> render -> env -> agents: this layer composes the first
 three into an RL environment and knows nothing of the agents.
 """
 
-from jaxbroncho.env.bronchoscopy import NUM_ACTIONS, BronchoEnv, EnvState, make_env
+from jaxbroncho.env.bronchoscopy import NUM_ACTIONS, BronchoEnv, EnvState
 from jaxbroncho.env.config import EXIT_NAMES, RANDOM, EnvConfig
 from jaxbroncho.env.tasks import TaskTable
 
@@ -16,5 +16,4 @@ __all__ = [
     "EnvConfig",
     "EnvState",
     "TaskTable",
-    "make_env",
 ]

@@ -56,7 +56,6 @@ class EnvState:
       force_sum: () float, N: sum over steps of the per-step largest force.
       reason: () int32: exit reason once done (``config.EXIT_NAMES``).
       stiffness: (2,) float: Young's modulus factors (sheath, endoscope).
-      rng: PRNG key of this episode (for policies that want one).
     """
 
     robot: physics.RobotState
@@ -69,7 +68,6 @@ class EnvState:
     force_sum: jax.Array
     reason: jax.Array
     stiffness: jax.Array
-    rng: jax.Array
 
 
 class BronchoEnv(Env):
@@ -123,7 +121,7 @@ class BronchoEnv(Env):
 
     def reset(self, rng: jax.Array) -> State:
         """A new episode: robot at its initial insertion, a (drawn) target."""
-        k_task, k_stiff, k_ep = jax.random.split(rng, 3)
+        k_task, k_stiff = jax.random.split(rng)
         task = jax.random.randint(k_task, (), 0, self.tasks.size)
         j = self.config.stiffness_jitter
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
@@ -142,7 +140,6 @@ class BronchoEnv(Env):
             force_sum=zero,
             reason=jnp.asarray(EXIT_NONE, jnp.int32),
             stiffness=stiffness,
-            rng=k_ep,
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -285,7 +282,3 @@ class BronchoEnv(Env):
         z = jnp.zeros(())
         return {"r_d": z, "r_a": z, "r_b": z, "r_g": z, "angle": z}
 
-
-def make_env(config: EnvConfig = EnvConfig(), **kwargs) -> BronchoEnv:
-    """The environment of ``config`` (builds, or loads from cache, its airway)."""
-    return BronchoEnv(config, **kwargs)
