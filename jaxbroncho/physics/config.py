@@ -63,22 +63,23 @@ class RobotConfig:
       insertion_min, insertion_max: sheath length deployed past the entry, m
         (0.01, 0.35).
       extension_min, extension_max: endoscope length past the sheath tip, m
-        (0.002, 0.08); the minimum is positive so endoscope elements keep a
+        (0.002, 0.12); the minimum is positive so endoscope elements keep a
         length.
       insertion_init, extension_init: state made by ``init_state``, m
         (0.02, 0.005).
       step_translation: insertion/extension change of one action, m (3e-3).
       step_bend: bend change of one action, rad (0.2).
-      n_sheath, n_endo: element counts (20, 8).
+      n_sheath, n_endo: element counts (20, 12).
       contact_stiffness: penalty stiffness per contact sample, N/m (2e4); a
         1 N contact sinks 0.05 mm into the wall.
       force_limit: largest contact force an actuation change may build up
         at one sample, N (2.0): the feeder and the tendons stall beyond it
         (``solver.stall_search``); the paper measures below about 1.2 N.
       max_iters: cap on Newton iterations per solve, all stall trials
-        together (24).
-      trial_iters: Newton iterations one stall trial may take before a
-        smaller part of the actuation change is tried (6).
+        together (32).
+      trial_iters: Newton iterations after which a stall trial whose
+        iterate still loads the wall far (4x) beyond ``force_limit`` gives
+        way to a smaller part of the actuation change (6).
       tol: absolute residual tolerance, the largest joint-torque imbalance,
         N m (1e-5).
       rtol: relative tolerance (1e-4), times the load moment scale
@@ -104,16 +105,16 @@ class RobotConfig:
     insertion_min: float = 0.01
     insertion_max: float = 0.35
     extension_min: float = 0.002
-    extension_max: float = 0.08
+    extension_max: float = 0.12
     insertion_init: float = 0.02
     extension_init: float = 0.005
     step_translation: float = 3e-3
     step_bend: float = 0.2
     n_sheath: int = 20
-    n_endo: int = 8
+    n_endo: int = 12
     contact_stiffness: float = 2e4
     force_limit: float = 2.0
-    max_iters: int = 24
+    max_iters: int = 32
     trial_iters: int = 6
     tol: float = 1e-5
     rtol: float = 1e-4

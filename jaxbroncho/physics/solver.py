@@ -20,9 +20,10 @@ stop when max |r| < tol + rtol * L sum|W|.
 
 ``stall_search`` wraps Newton in a continuation on the actuation that models
 force-limited actuators: a command that would load the wall beyond
-``force_limit`` (or that Newton cannot reach within ``trial_iters``) is cut
-back to 1/2, 1/4 or none of the change, so the wall is never loaded beyond
-the limit and deep penetrations cannot build up.
+``force_limit`` is cut back to 1/2, 1/4 or none of the change, so the wall
+is never loaded beyond the limit and deep penetrations cannot build up. A
+solve that runs out of iterations under the limit is kept unconverged and
+finished by the next one (warm start).
 
 The solution is differentiated implicitly (``jax.lax.custom_root``): the
 tangent solves J dtheta = -dr/dparams with the exact Jacobian of r at the
@@ -255,12 +256,14 @@ def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax
     bound. Modelled as continuation with backtracking on the actuation: the
     move from ``state.solved_actuation`` to ``state.actuation`` is tried at
     the fractions ``_FRACTIONS`` (1, 1/2, 1/4, 0) in turn; a fraction is
-    accepted when Newton converges within ``model.trial_iters`` iterations
-    and the largest contact force stays below
-    max(``model.force_limit``, the force the robot already holds). Fraction
-    0 is the previous equilibrium and is always accepted once converged.
-    All trials share one ``while_loop`` bounded by ``model.max_iters``
-    Newton iterations in total.
+    rejected when the largest contact force exceeds max(``model.force_limit``,
+    the force the robot already holds) at its root, or four times that after
+    ``model.trial_iters`` Newton iterations, and accepted when Newton
+    converges under the limit. Slow convergence alone is no stall: when the
+    budget of ``model.max_iters`` Newton iterations (all trials together,
+    one ``while_loop``) runs out on an iterate under the limit, that iterate
+    is kept unconverged and the next solve starts from it. Fraction 0 is the
+    previous shape and is always accepted.
 
     Returns:
       frac: () float in [0, 1], the accepted fraction (piecewise constant in
@@ -292,31 +295,40 @@ def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax
                          rod.remap(state.theta, state.rest, state.arc, lay))
 
     def cond(c):
-        _, _, _, total, _, done, _ = c
-        return (total < model.max_iters) & ~done
+        _, _, _, total, _, stop, _, _ = c
+        return (total < model.max_iters) & ~stop
 
     def body(c):
-        theta, k, it, total, mu, _, _ = c
+        theta, k, it, total, mu, _, _, _ = c
         _, prob = problem(k)
         new, conv, mu, fmax, res = prob.newton_step(theta, mu)
-        accept = conv & ((fmax <= limit) | (k == last))
-        # A trial whose iterate loads the wall far past the limit after two
-        # iterations will not come back under it: give up on it early.
-        over = (fmax > limit) & (conv | ((it >= 2) & (fmax > _EARLY_OVER * limit)))
-        # Keep the last iteration of the budget for fraction 0 (no move).
+        under = (fmax <= limit) | (k == last)
+        # This is the budget's last iteration, or the one before, which is kept
+        # for confirming fraction 0 (no move) if the wall is loaded too far.
         out_of_budget = total + 2 >= model.max_iters
-        reject = ~accept & (k < last) & (over | (it + 1 >= model.trial_iters) | out_of_budget)
+        # A slow solve is no stall: an iterate under the force limit when the
+        # budget runs out is kept, unconverged, and the next solve goes on
+        # from it (warm start); ``converged`` and ``residual`` say so.
+        accept = under & (conv | out_of_budget)
+        # A trial that loads the wall past the limit at its root stalls; so
+        # does one whose iterate is still far past it after ``trial_iters``
+        # iterations (early iterates of a move into the wall overshoot the
+        # root's force, so a moderate excess is no reason to give up).
+        over = (fmax > limit) & (conv | ((it + 1 >= model.trial_iters)
+                                         & (fmax > _EARLY_OVER * limit)))
+        reject = ~accept & (k < last) & (over | out_of_budget)
         k_next = jnp.where(reject & out_of_budget, last, jnp.where(reject, k + 1, k))
-        theta_next = jnp.where(accept, theta, jnp.where(reject, guess(k_next), new))
+        # (On acceptance ``new`` is ``theta`` when converged, else one more step.)
+        theta_next = jnp.where(reject, guess(k_next), new)
         mu_next = jnp.where(reject, jnp.asarray(_MU_START, dt), mu)
         it_next = jnp.where(reject, 0, it + 1)
-        return (theta_next, k_next, it_next, total + (~accept).astype(jnp.int32), mu_next,
-                accept, res)
+        return (theta_next, k_next, it_next, total + (~accept | ~conv).astype(jnp.int32),
+                mu_next, accept, accept & conv, res)
 
     init = (guess(0), jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
-            jnp.array(False), jnp.asarray(jnp.inf, dt))
-    theta, k, _, total, _, done, res = jax.lax.while_loop(cond, body, init)
-    return fracs[k], theta, total, done, res
+            jnp.array(False), jnp.array(False), jnp.asarray(jnp.inf, dt))
+    theta, k, _, total, _, _, conv, res = jax.lax.while_loop(cond, body, init)
+    return fracs[k], theta, total, conv, res
 
 
 def equilibrium(model: RobotModel, grid: SDFGrid, lay: rod.Layout, theta0: jax.Array,

@@ -185,3 +185,25 @@ def test_actuators_stall_at_the_force_limit(tube):
     # The bend reached stays below the command of 6 x 0.2 rad.
     assert float(s.actuation.sheath_bend[0]) < 6 * cfg.step_bend - 1e-3
     assert float(s.penetration) < 0.5e-3
+
+
+def test_a_slow_solve_is_no_stall(tube):
+    """Running out of Newton iterations under the force limit keeps the move.
+
+    With a budget of two iterations, a command into the tube's wall is not
+    cut back (nothing loads the wall beyond the limit): the state keeps the
+    commanded actuation, unconverged, and the next solves finish it.
+    """
+    cfg = RobotConfig(n_sheath=8, n_endo=4, max_iters=2, trial_iters=1, force_limit=50.0)
+    model = make_model(cfg)
+    s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    f = jax.jit(step)
+    for a in [0] * 15:
+        s = f(model, tube, s, a, ENTRY, DOWN)
+    s = f(model, tube, s, 2, ENTRY, DOWN)  # bend the sheath towards the wall
+    assert not bool(s.stalled)
+    assert float(s.actuation.sheath_bend[0]) == pytest.approx(cfg.step_bend, rel=1e-5)
+    done = jax.jit(solve)
+    for _ in range(30):
+        s = done(model, tube, s, ENTRY, DOWN)
+    assert bool(s.converged) and not bool(s.stalled)
