@@ -27,6 +27,12 @@ def _point_polyline_distance(p: jax.Array, line: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.min(d2) + 1e-18)
 
 
+def branch_distances(p: jax.Array, lines: jax.Array, num: jax.Array) -> jax.Array:
+    """(K,) m: distance from ``p`` (3,) to each path branch (inf past ``num``)."""
+    d = jax.vmap(lambda line: _point_polyline_distance(p, line))(lines)
+    return jnp.where(jnp.arange(lines.shape[0]) < num, d, jnp.inf)
+
+
 def locate(tip: jax.Array, lines: jax.Array, num: jax.Array, k_prev: jax.Array):
     """Current path branch and distance from the path.
 
@@ -36,18 +42,21 @@ def locate(tip: jax.Array, lines: jax.Array, num: jax.Array, k_prev: jax.Array):
       num: () int: valid branches.
       k_prev: () int: the previous current branch.
     Returns:
-      k: () int32: the current branch; it advances when the tip is nearer to a
-        deeper path branch than to the current one, and never goes back (the
-        reward keeps pulling towards the deepest branch reached).
+      k: () int32: the current branch. It advances one branch at a time, to
+        k + 1 when the tip is at least as near to branch k + 1 as to branch k
+        (up to two advances a call), and never goes back (the reward keeps
+        pulling towards the deepest branch reached). Comparing neighbours
+        only, not all branches, keeps k right where the path doubles back
+        near itself (an upper-lobe path runs back up beside its main bronchus).
       dist: () float, m: distance from the tip to the reference path.
     """
-    d = jax.vmap(lambda line: _point_polyline_distance(tip, line))(lines)
-    valid = jnp.arange(lines.shape[0]) < num
-    d = jnp.where(valid, d, jnp.inf)
-    # Ties (at a bifurcation) go to the deeper branch.
-    nearest = lines.shape[0] - 1 - jnp.argmin(d[::-1])
-    k = jnp.maximum(k_prev, nearest).astype(jnp.int32)
-    return k, jnp.min(d)
+    d = branch_distances(tip, lines, num)
+    k = jnp.asarray(k_prev, jnp.int32)
+    for _ in range(2):
+        k = k + (d[jnp.minimum(k + 1, lines.shape[0] - 1)] <= d[k]).astype(jnp.int32) * (
+            k + 1 < num
+        )
+    return k.astype(jnp.int32), jnp.min(d)
 
 
 def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:

@@ -29,6 +29,8 @@ class TaskTable:
       target: (T, 3) float, m: target points.
       length: (T,) float, m: reference path lengths.
       branch: (T,) int32: target branch ids in the tree.
+      radius: (T, K) float, m: mean lumen radius of the k-th path branch
+        (padding repeats the target branch's).
     """
 
     ends: jax.Array
@@ -38,6 +40,7 @@ class TaskTable:
     target: jax.Array
     length: jax.Array
     branch: jax.Array
+    radius: jax.Array
 
     @property
     def size(self) -> int:
@@ -69,6 +72,7 @@ def target_branches(airway: Airway, config: EnvConfig) -> list[int]:
 def task_table(airway: Airway, branches: list[int]) -> TaskTable:
     """Stack the reference paths to ``branches`` of ``airway``."""
     pts = np.asarray(airway.tree.points)
+    mean_radius = np.asarray(airway.tree.radius).mean(axis=1)
     rows = []
     for b in branches:
         path = reference_path(airway.tree, b)
@@ -76,7 +80,11 @@ def task_table(airway: Airway, branches: list[int]) -> TaskTable:
         n = int(path.num)
         lines = np.repeat(np.asarray(path.target)[None, None], len(ids), 0).repeat(pts.shape[1], 1)
         lines[:n] = pts[ids[:n]]
-        rows.append((path.ends, path.starts, lines, path.num, path.target, path.length, b))
+        radius = np.full(len(ids), mean_radius[b])
+        radius[:n] = mean_radius[ids[:n]]
+        rows.append(
+            (path.ends, path.starts, lines, path.num, path.target, path.length, b, radius)
+        )
     cols = list(zip(*rows, strict=True))
     return TaskTable(
         ends=jnp.stack([jnp.asarray(x) for x in cols[0]]),
@@ -86,4 +94,5 @@ def task_table(airway: Airway, branches: list[int]) -> TaskTable:
         target=jnp.stack([jnp.asarray(x) for x in cols[4]]),
         length=jnp.stack([jnp.asarray(x) for x in cols[5]]),
         branch=jnp.asarray(cols[6], jnp.int32),
+        radius=jnp.asarray(np.stack(cols[7]), jnp.float32),
     )

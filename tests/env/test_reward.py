@@ -94,3 +94,23 @@ def test_locate_advances_and_measures_distance():
     # Back in the first branch: k stays (the reward keeps pulling deeper).
     k, _ = locate(jnp.array([0.0, 0, -0.01]), lines, jnp.int32(3), k)
     assert int(k) == 1
+
+
+def test_locate_follows_a_path_that_doubles_back():
+    # Down 50 mm, then a branch back up beside the first one (an upper lobe):
+    # a tip in the first branch near its end is near the second too, but the
+    # current branch must stay 0 until the tip reaches the turn.
+    lines = jnp.array(
+        [
+            [[0, 0, 0], [0, 0, -0.05]],
+            [[0, 0, -0.05], [0.008, 0, -0.055]],
+            [[0.008, 0, -0.055], [0.008, 0, -0.02]],
+            [[0.008, 0, -0.02], [0.008, 0, -0.02]],  # padding
+        ],
+        jnp.float32,
+    )
+    tip = jnp.array([0.005, 0, -0.03])  # 5 mm from branch 0, 3 mm from branch 2
+    k, _ = locate(tip, lines, jnp.int32(3), jnp.int32(0))
+    assert int(k) == 0
+    k, _ = locate(jnp.array([0.004, 0, -0.052]), lines, jnp.int32(3), k)
+    assert int(k) == 1
