@@ -1,12 +1,16 @@
 """A scripted explorer that steers with privileged information: the reference path.
 
 Used for the Stage I data collection and as evidence that the tasks can be
-solved in this simulator. Each step it looks a few millimetres ahead along
-the reference centerline, bends the active tube towards that point when the
-tip points away from it, inserts when aligned, and backs off when the wall
-pushes hard or the tip strays; with probability ``noise`` it takes a random
-action instead. It follows the paper's convenience prior (sheath before
-generation 3, endoscope after), like the baselines.
+solved in this simulator. Each step it looks a few branch radii ahead along
+the reference centerline (projected onto the current and next branch only),
+bends the active tube towards that point when the tip points away from it,
+inserts when one step keeps the tip within the tube's clearance, and backs
+off the tube that bears the largest contact force when the wall pushes hard
+or the tip strays; with probability ``noise`` it takes a random action
+instead. It follows the paper's convenience prior (sheath before generation
+3, endoscope after), like the baselines, and hands over to the endoscope
+early when the wall holds the sheath back; the sheath follows a far-extended
+endoscope while its branch has room.
 
 Bending kinematics: a positive bend in a tube's xOz plane turns the tip
 direction towards the tip frame's +x axis, one in yOz towards +y (checked in
@@ -23,7 +27,7 @@ import jax.numpy as jnp
 
 from jaxbroncho import physics
 from jaxbroncho.env.bronchoscopy import PRIOR_GENERATION, SHEATH_ACTIONS, BronchoEnv, EnvState
-from jaxbroncho.env.reward import locate
+from jaxbroncho.env.reward import branch_distances, locate
 
 # Action offsets within a tube's six (physics.ACTION_NAMES).
 INSERT, RETRACT, BENDX_POS, BENDX_NEG, BENDY_POS, BENDY_NEG = range(6)
@@ -33,9 +37,16 @@ INSERT, RETRACT, BENDX_POS, BENDX_NEG, BENDY_POS, BENDY_NEG = range(6)
 class ExplorerConfig:
     """Settings of the scripted explorer.
 
-    lookahead: distance along the reference path to aim at [m].
-    align: angle to the aim point below which the explorer inserts [rad].
-    back_force: contact force above which it retracts [N].
+    lookahead: the largest distance along the reference path to aim at [m].
+    lookahead_radii: the aim distance in radii of the current path branch; the
+      aim is ``clip(lookahead_radii * radius, lookahead_min, lookahead)``, so it
+      does not cut the corners of short, narrow branches [-].
+    lookahead_min: the smallest aim distance [m].
+    align: angle to the aim point below which the explorer inserts [rad]; in
+      narrow branches the angle whose drift over one step stays within the
+      active tube's clearance, down to ``align_min`` [rad].
+    align_min: the smallest such angle [rad].
+    back_force: contact force above which it retracts the tube that bears it [N].
     back_distance: distance from the path above which it retracts if the aim
       point lies behind the tip [m].
     noise: probability of a uniformly random action instead [-].
@@ -43,46 +54,67 @@ class ExplorerConfig:
       random bend of the active tube) [-].
     handover: endoscope extension past its initial value beyond which the
       endoscope leads even before generation 3 (after the sheath jammed) [m].
+    handover_force: contact force on the sheath above which the endoscope
+      takes over before generation 3 [N].
     follow: fraction of the endoscope's extension range past which forward
       moves advance the sheath (with the endoscope) instead [-].
+    sheath_clearance: the sheath follows the endoscope only while the path
+      branch at its tip is wider than its radius by this much [m].
     """
 
     lookahead: float = 20e-3
+    lookahead_radii: float = 4.0
+    lookahead_min: float = 5e-3
     align: float = 0.25
+    align_min: float = 0.08
     back_force: float = 1.5
     back_distance: float = 8e-3
     noise: float = 0.05
     recover_retract: float = 0.5
     handover: float = 5e-3
+    handover_force: float = 0.5
     follow: float = 0.5
+    sheath_clearance: float = 0.5e-3
 
     def __post_init__(self):
         for name, lo, hi in (
             ("lookahead", 1e-4, 0.1),
+            ("lookahead_radii", 0.0, 100.0),
+            ("lookahead_min", 1e-4, self.lookahead),
             ("align", 0.0, 3.0),
+            ("align_min", 0.0, self.align),
             ("back_force", 0.0, 1e3),
             ("back_distance", 1e-4, 0.2),
             ("noise", 0.0, 1.0),
             ("recover_retract", 0.0, 1.0),
             ("handover", 0.0, 0.1),
+            ("handover_force", 0.0, 1e3),
             ("follow", 0.0, 1.0),
+            ("sheath_clearance", 0.0, 0.05),
         ):
             v = getattr(self, name)
             if not lo <= v <= hi:
                 raise ValueError(f"ExplorerConfig.{name} = {v!r} out of range [{lo}, {hi}]")
 
 
-def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead: float) -> jax.Array:
-    """The point ``ahead`` metres past the tip's projection on the path (3,)."""
-    k, p, _ = lines.shape
-    valid = (jnp.arange(k) < num)[:, None]
-    pts = jnp.where(valid[..., None], lines, lines[num - 1, -1]).reshape(k * p, 3)
+def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:
+    """The point ``ahead`` metres along the path past the tip's projection (3,).
+
+    ``k`` (the current branch), if given, restricts the projection to branches
+    k and k + 1, so a path that doubles back near itself is not short-cut.
+    """
+    nk, p, _ = lines.shape
+    valid = (jnp.arange(nk) < num)[:, None]
+    pts = jnp.where(valid[..., None], lines, lines[num - 1, -1]).reshape(nk * p, 3)
     seg = jnp.sqrt(jnp.sum(jnp.diff(pts, axis=0) ** 2, -1) + 1e-18)
     s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
     a, b = pts[:-1], pts[1:]
     ab = b - a
     t = jnp.clip(jnp.sum((tip - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
     d2 = jnp.sum((a + t[:, None] * ab - tip) ** 2, -1)
+    if k is not None:
+        branch = jnp.arange(nk * p - 1) // p
+        d2 = jnp.where((branch >= k) & (branch <= k + 1), d2, jnp.inf)
     j = jnp.argmin(d2)
     s_aim = jnp.minimum(s[j] + t[j] * seg[j] + ahead, s[-1])
     return jnp.stack([jnp.interp(s_aim, s, pts[:, i]) for i in range(3)])
@@ -95,11 +127,18 @@ def explorer_action(
     model = env.robot_model(es.stiffness)
     tip, rot = physics.tip_pose(model, es.robot)
     t = env.tasks
-    aim = aim_point(t.lines[es.task], t.num[es.task], tip, cfg.lookahead)
+    lines, num, radius = t.lines[es.task], t.num[es.task], t.radius[es.task]
+    ahead = jnp.clip(cfg.lookahead_radii * radius[es.k], cfg.lookahead_min, cfg.lookahead)
+    aim = aim_point(lines, num, tip, ahead, es.k)
     u = aim - tip
     u = u / jnp.sqrt(jnp.sum(u * u) + 1e-18)
     ex, ey, ez = u @ rot[:, 0], u @ rot[:, 1], u @ rot[:, 2]
     err = jnp.arctan2(jnp.sqrt(ex * ex + ey * ey), ez)
+    # The sheath leads to generation 3 (the convenience prior), unless it has
+    # jammed: once the endoscope has been pushed out past the sheath, it leads.
+    endo_out = es.robot.actuation.extension > env.robot_config.extension_init + cfg.handover
+    endo = (es.k >= PRIOR_GENERATION) | endo_out
+    tube = jnp.where(endo, SHEATH_ACTIONS, 0)
     # A bend in xOz turns the tip towards its +-x axis, in yOz towards +-y:
     # correct the larger component of the error.
     bend = jnp.where(
@@ -107,22 +146,40 @@ def explorer_action(
         jnp.where(ex > 0, BENDX_POS, BENDX_NEG),
         jnp.where(ey > 0, BENDY_POS, BENDY_NEG),
     )
-    move = jnp.where(err > cfg.align, bend, INSERT)
-    _, path_dist = locate(tip, t.lines[es.task], t.num[es.task], es.k)
-    pushed = physics.contact_force_max(es.robot) > cfg.back_force
+    # Insert only if one step keeps the tip within the clearance of the
+    # active tube in the current branch; at least ``align_min``.
+    r_tube = jnp.where(endo, model.r_endo, model.r_sheath)
+    clearance = jnp.maximum(radius[es.k] - r_tube, 0.0)
+    align = jnp.clip(jnp.arctan2(clearance, model.step_translation), cfg.align_min, cfg.align)
+    move = jnp.where(err > align, bend, INSERT)
+    _, path_dist = locate(tip, lines, num, es.k)
     # Off the path and pointing away from it: back off rather than push on.
     lost = (path_dist > cfg.back_distance) & (err > 0.5 * jnp.pi)
-    move = jnp.where(pushed | lost, RETRACT, move)
-    # The sheath leads to generation 3 (the convenience prior), unless it has
-    # jammed: once the endoscope has been pushed out past the sheath, it leads.
-    endo_out = es.robot.actuation.extension > env.robot_config.extension_init + cfg.handover
-    endo = (es.k >= PRIOR_GENERATION) | endo_out
-    tube = jnp.where(endo, SHEATH_ACTIONS, 0)
+    move = jnp.where(lost, RETRACT, move)
     action = tube + move
-    # The sheath follows a far-extended endoscope: insert it while aligned, so
-    # the endoscope's limited extension is not spent before the target.
+    # The sheath follows a far-extended endoscope (inserted while aligned, so
+    # the endoscope's limited extension is not spent before the target), as
+    # long as the path branch at the sheath tip has room for it and the wall
+    # does not already hold it back (samples 0 .. 2 n_sheath - 1 lie on the
+    # sheath's elements).
+    force = es.robot.contact_force
+    sheath_force = jnp.max(force[: 2 * model.n_sheath])
+    # The sheath tip's branch: the deepest nearest one up to the tip's.
+    d_sheath = branch_distances(es.robot.nodes[model.n_sheath], lines, num)
+    d_sheath = jnp.where(jnp.arange(d_sheath.shape[0]) <= es.k, d_sheath, jnp.inf)
+    k_sheath = d_sheath.shape[0] - 1 - jnp.argmin(d_sheath[::-1])
+    roomy = (radius[k_sheath] > model.r_sheath + cfg.sheath_clearance) & (
+        sheath_force < 0.5 * cfg.back_force
+    )
     far_out = es.robot.actuation.extension > cfg.follow * env.robot_config.extension_max
-    action = jnp.where(endo & far_out & (move == INSERT), INSERT, action)
+    action = jnp.where(endo & far_out & roomy & (move == INSERT), INSERT, action)
+    # A sheath that the wall holds back hands over to the endoscope.
+    action = jnp.where(~endo & (sheath_force > cfg.handover_force) & (move == INSERT),
+                       SHEATH_ACTIONS + INSERT, action)
+    # Pushed hard: retract the tube that bears the largest contact force.
+    on_sheath = jnp.argmax(force) < 2 * model.n_sheath
+    pushed = jnp.max(force) > cfg.back_force
+    action = jnp.where(pushed, jnp.where(on_sheath, RETRACT, SHEATH_ACTIONS + RETRACT), action)
     k_noise, k_act, k_rec, k_pick = jax.random.split(key, 4)
     random_action = jax.random.randint(k_act, (), 0, SHEATH_ACTIONS) + tube
     # Blocked by the wall (the actuators stalled on the last command): back off
@@ -131,7 +188,7 @@ def explorer_action(
     recovery = tube + jnp.where(jax.random.uniform(k_rec) < cfg.recover_retract, RETRACT, bend_any)
     # A jammed sheath hands over to the endoscope.
     recovery = jnp.where(endo, recovery, SHEATH_ACTIONS + INSERT)
-    action = jnp.where(es.robot.stalled, recovery, action)
+    action = jnp.where(es.robot.stalled & ~pushed, recovery, action)
     explore = jax.random.uniform(k_noise) < cfg.noise
     return jnp.where(explore, random_action, action).astype(jnp.int32)
 
