@@ -112,6 +112,16 @@ class CameraConfig:
         return (self.height, self.width)
 
 
+def dot3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a . b of two (3,) vectors -> (), as products and sums.
+
+    Under vmap, ``jnp.sum(a * b)`` or ``jnp.dot`` on 3-vectors lower to
+    reductions over a minor axis of 3, which XLA:CPU runs as separate,
+    unvectorised kernels; products and sums fuse with their neighbours.
+    """
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def pixel_direction_camera(cfg: CameraConfig, i: jax.Array, j: jax.Array) -> jax.Array:
     """Un-normalised ray direction of pixel (i, j) in the camera frame.
 

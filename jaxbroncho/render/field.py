@@ -109,28 +109,42 @@ class RenderGrid:
     def nbytes(self) -> int:
         return int(self.data.size * self.data.dtype.itemsize + self.table.size * 4)
 
-    def _corners(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Corner samples (2, 2, 2) metres and cell fractions (3,) at p (3,)."""
-        hi = jnp.asarray([n * BRICK for n in self.table.shape], p.dtype) - 1e-3
-        u = jnp.clip((p - self.origin) * self.inv_spacing, 0.0, hi)
-        iu = jnp.floor(u).astype(jnp.int32)
-        f = u - iu
-        c = iu // BRICK
-        i = iu - c * BRICK
-        bid = self.table[c[0], c[1], c[2]]
+    def _corners(self, p: jax.Array) -> tuple[list[jax.Array], list[jax.Array]]:
+        """Corner samples and cell fractions at p (3,) metres.
+
+        Returns eight () corner values, metres, in (dx, dy, dz) C order, and
+        the three () fractions. Written on the point's components, with shifts
+        and masks for the brick arithmetic and one scalar read a corner:
+        under vmap, (3,)- and (8,)-vectors become (N, 3) and (N, 8) arrays
+        whose strided minor axis keeps XLA:CPU from fusing the lookup into
+        one vectorised loop (docs/render.md measures the difference).
+        """
+        ncell = [n * BRICK for n in self.table.shape]
+        iu, f = [], []
+        for k in range(3):
+            u = (p[k] - self.origin[k]) * self.inv_spacing
+            # Clamp in integers: also maps a NaN point into the box.
+            i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, ncell[k] - 1)
+            iu.append(i)
+            f.append(jnp.clip(u - i.astype(p.dtype), 0.0, 1.0))
+        nx, ny, nz = self.table.shape
+        brick = ((iu[0] >> 3) * ny + (iu[1] >> 3)) * nz + (iu[2] >> 3)
+        bid = self.table.reshape(-1).at[brick].get(mode="promise_in_bounds")
+        local = [i & (BRICK - 1) for i in iu]
+        flat = self.data.reshape(-1)
         if self.layout == "cells":
-            v = self.data[bid * BRICK**3 + (i[0] * BRICK + i[1]) * BRICK + i[2]]
+            cell = bid * BRICK**3 + (local[0] * BRICK + local[1]) * BRICK + local[2]
+            idx = [cell * 8 + k for k in range(8)]
         else:
-            base = bid * APRON**3 + (i[0] * APRON + i[1]) * APRON + i[2]
-            v = self.data[base + _POOL_OFFSETS]
-        return v.astype(p.dtype).reshape(2, 2, 2), f
+            base = bid * APRON**3 + (local[0] * APRON + local[1]) * APRON + local[2]
+            idx = [base + int(o) for o in _POOL_OFFSETS]
+        v = [flat.at[i].get(mode="promise_in_bounds").astype(p.dtype) for i in idx]
+        return v, f
 
     def distance(self, p: jax.Array) -> jax.Array:
         """p: (3,) metres -> () metres, negative in the lumen (trilinear)."""
         v, f = self._corners(p)
-        x = v[0] + (v[1] - v[0]) * f[0]
-        y = x[0] + (x[1] - x[0]) * f[1]
-        return y[0] + (y[1] - y[0]) * f[2]
+        return _trilinear_with_gradient(v, f, self.inv_spacing)[0]
 
     def distance_and_gradient(self, p: jax.Array) -> tuple[jax.Array, jax.Array]:
         """p: (3,) metres -> (() metres, (3,) unitless gradient).
@@ -144,21 +158,25 @@ class RenderGrid:
 
 
 def _trilinear_with_gradient(v, f, inv_h):
-    """Trilinear value and gradient from corners v (2, 2, 2) and fractions f (3,).
+    """Trilinear value and gradient from eight corners and three fractions.
 
-    Written out with products and sums: under vmap, einsum over these tiny
-    axes lowers to batched dot products, which XLA:CPU runs one by one.
+    v: eight () corner values in (dx, dy, dz) C order; f: three () cell
+    fractions in [0, 1]; inv_h: () 1/metres. Returns (() value, (3,)
+    gradient * inv_h). Scalars throughout (see ``RenderGrid._corners``);
+    XLA drops the gradient where only the value is used.
     """
-    # Along x, then y, then z, keeping the differences for the gradient.
-    x = v[0] + (v[1] - v[0]) * f[0]  # (2, 2)
-    dx = v[1] - v[0]
-    y = x[0] + (x[1] - x[0]) * f[1]  # (2,)
-    dxy = dx[0] + (dx[1] - dx[0]) * f[1]
-    dy = x[1] - x[0]
-    d = y[0] + (y[1] - y[0]) * f[2]
-    gx = dxy[0] + (dxy[1] - dxy[0]) * f[2]
-    gy = dy[0] + (dy[1] - dy[0]) * f[2]
-    gz = y[1] - y[0]
+    fx, fy, fz = f
+    # Along x (corner k and k + 4), then y, then z, keeping the differences.
+    x = [v[k] + (v[k + 4] - v[k]) * fx for k in range(4)]  # (y, z) = 00, 01, 10, 11
+    dx = [v[k + 4] - v[k] for k in range(4)]
+    y0 = x[0] + (x[2] - x[0]) * fy
+    y1 = x[1] + (x[3] - x[1]) * fy
+    dxy0 = dx[0] + (dx[2] - dx[0]) * fy
+    dxy1 = dx[1] + (dx[3] - dx[1]) * fy
+    d = y0 + (y1 - y0) * fz
+    gx = dxy0 + (dxy1 - dxy0) * fz
+    gy = (x[2] - x[0]) + ((x[3] - x[1]) - (x[2] - x[0])) * fz
+    gz = y1 - y0
     return d, jnp.stack([gx, gy, gz]) * inv_h
 
 

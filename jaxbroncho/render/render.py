@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxbroncho.airways.sdf import SDFGrid
-from jaxbroncho.render.camera import CameraConfig, pixel_direction_camera, pixel_grid
+from jaxbroncho.render.camera import CameraConfig, dot3, pixel_direction_camera, pixel_grid
 from jaxbroncho.render.field import GridField, central_gradient
 from jaxbroncho.render.overlay import (
     OverlayConfig,
@@ -26,7 +26,7 @@ from jaxbroncho.render.overlay import (
     line_coverage,
     project_polyline,
 )
-from jaxbroncho.render.shade import ShadingConfig, shade
+from jaxbroncho.render.shade import ShadingConfig, shade_channels
 from jaxbroncho.render.trace import Hit, trace_cone, trace_ray
 
 DEFAULT_SHADING = ShadingConfig()
@@ -130,29 +130,42 @@ def render(
     segs: Segments2D | None = None
     if centerline is not None:
         segs = project_polyline(cfg, position, rotation, centerline)
-    color = jnp.asarray(overlay.color, jnp.float32)
 
     def pixel(i, j, t0):
         h, direction = _pixel_hit(cfg, field, position, rotation, i, j, t0)
-        scale = jnp.sqrt(jnp.sum(direction * direction))
+        scale = jnp.sqrt(dot3(direction, direction))
         view = direction / scale
         normal = h.normal
         if shading.smooth_normals:
             g = central_gradient(field, h.point, getattr(field, "spacing", 0.25e-3))
-            normal = -g / jnp.sqrt(jnp.sum(g * g) + 1e-30)
+            normal = -g / jnp.sqrt(dot3(g, g) + 1e-30)
         # Wall length under one pixel: range over focal, stretched by obliquity.
-        cos_in = jnp.maximum(-jnp.sum(normal * view), 0.2)
+        cos_in = jnp.maximum(-dot3(normal, view), 0.2)
         footprint = h.t * scale / (cfg.focal * cos_in)
-        rgb = shade(
+        rgb = shade_channels(
             shading, h.point, normal, view, h.t * scale, 1.0 / scale, h.hit, footprint
         )
         if segs is not None:
             centre = jnp.stack([i, j]).astype(jnp.float32) + 0.5
             cov = line_coverage(overlay, segs, centre, h.t)
-            rgb = rgb + (color - rgb) * cov
+            rgb = tuple(c + (oc - c) * cov for c, oc in zip(rgb, overlay.color, strict=True))
         return rgb, h.t
 
     ii, jj = pixel_grid(cfg)
     t0 = start_depths(cfg, field, position, rotation)
-    rgb, depth = jax.vmap(pixel)(ii.ravel(), jj.ravel(), t0.ravel())
-    return rgb.reshape(cfg.shape + (3,)), depth.reshape(cfg.shape)
+    channels, depth = jax.vmap(pixel)(ii.ravel(), jj.ravel(), t0.ravel())
+    return _interleave(channels).reshape(cfg.shape + (3,)), depth.reshape(cfg.shape)
+
+
+def _interleave(channels: tuple[jax.Array, ...]) -> jax.Array:
+    """Three (N,) channel planes -> (N, 3), channel last.
+
+    Written as updates of a zero image rather than ``jnp.stack``: XLA:CPU
+    fuses a stack's producers into it and then evaluates all of shading once
+    per output element, unvectorised (several times slower than shading
+    itself); updates keep shading a vectorised loop over pixels.
+    """
+    out = jnp.zeros(channels[0].shape + (len(channels),), channels[0].dtype)
+    for c, plane in enumerate(channels):
+        out = out.at[:, c].set(plane)
+    return out

@@ -21,6 +21,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxbroncho.render.camera import dot3
+
 
 @dataclasses.dataclass(frozen=True)
 class ShadingConfig:
@@ -85,19 +87,23 @@ class ShadingConfig:
 # --------------------------------------------------------------------------
 
 
-def _hash3(i: jax.Array) -> jax.Array:
-    """Integer lattice point (3,) int32 -> () float in [0, 1) (a 32-bit mix)."""
-    u = i.astype(jnp.uint32)
-    h = (
-        u[0] * jnp.uint32(0x8DA6B343) ^ u[1] * jnp.uint32(0xD8163841)
-        ^ u[2] * jnp.uint32(0xCB1AB31F)
-    )
+# Odd multipliers of the lattice hash, one per axis.
+_HASH_MUL = (0x8DA6B343, 0xD8163841, 0xCB1AB31F)
+
+
+def _mix(h: jax.Array) -> jax.Array:
+    """uint32 () -> () float in [0, 1): a 32-bit finaliser (xorshift-multiply)."""
     h = h ^ (h >> 16)
     h = h * jnp.uint32(0x7FEB352D)
     h = h ^ (h >> 15)
     h = h * jnp.uint32(0x846CA68B)
     h = h ^ (h >> 16)
     return (h >> 8).astype(jnp.float32) * (1.0 / (1 << 24))
+
+
+def _fade(f: jax.Array) -> jax.Array:
+    """Quintic fade 6f^5 - 15f^4 + 10f^3 (C2 at the lattice)."""
+    return f * f * f * (f * (f * 6.0 - 15.0) + 10.0)
 
 
 def value_noise(x: jax.Array) -> jax.Array:
@@ -108,18 +114,28 @@ def value_noise(x: jax.Array) -> jax.Array:
     Returns:
       () float in [0, 1]; C2 in ``x`` (quintic fade), so its gradient is
       finite everywhere.
+
+    The corner hash is ``mix(a_x ^ a_y ^ a_z)`` with ``a = lattice index *
+    multiplier`` per axis, so the next corner's term is one addition. Written
+    on scalars, not (3,) or (8,) vectors: under vmap those become arrays
+    with a short strided minor axis, and XLA:CPU then runs the noise as many
+    small unfused loops (about 20x slower, docs/render.md).
     """
-    i = jnp.floor(x)
-    f = x - i
-    w = f * f * f * (f * (f * 6.0 - 15.0) + 10.0)
-    ii = i.astype(jnp.int32)
-    v = jnp.stack([
-        _hash3(ii + jnp.array([dx, dy, dz], jnp.int32))
-        for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)
-    ]).reshape(2, 2, 2)
-    a = v[0] + (v[1] - v[0]) * w[0]
-    b = a[0] + (a[1] - a[0]) * w[1]
-    return b[0] + (b[1] - b[0]) * w[2]
+    a, w = [], []
+    for k in range(3):
+        i = jnp.floor(x[k])
+        w.append(_fade(x[k] - i))
+        ak = i.astype(jnp.int32).astype(jnp.uint32) * jnp.uint32(_HASH_MUL[k])
+        a.append((ak, ak + jnp.uint32(_HASH_MUL[k])))
+
+    def along_x(dy, dz):
+        h = a[1][dy] ^ a[2][dz]
+        v0 = _mix(a[0][0] ^ h)
+        return v0 + (_mix(a[0][1] ^ h) - v0) * w[0]
+
+    y0 = along_x(0, 0) + (along_x(1, 0) - along_x(0, 0)) * w[1]
+    y1 = along_x(0, 1) + (along_x(1, 1) - along_x(0, 1)) * w[1]
+    return y0 + (y1 - y0) * w[2]
 
 
 def mucosa_albedo(cfg: ShadingConfig, point: jax.Array, footprint: jax.Array = 0.0) -> jax.Array:
@@ -133,13 +149,24 @@ def mucosa_albedo(cfg: ShadingConfig, point: jax.Array, footprint: jax.Array = 0
     Returns:
       (3,) float RGB albedo in [0, 1].
     """
+    return jnp.stack(albedo_channels(cfg, point, footprint))
+
+
+def albedo_channels(
+    cfg: ShadingConfig, point: jax.Array, footprint: jax.Array = 0.0
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``mucosa_albedo`` as three () channels (R, G, B), each in [0, 1].
+
+    The renderer keeps colours as separate scalars until the frame is
+    assembled: a stacked (3,) colour under vmap is an (N, 3) array, and
+    XLA:CPU evaluates everything fused into it once per channel, unvectorised.
+    """
     x = point / cfg.texture_scale
     blotch = value_noise(x)
-    base = jnp.asarray(cfg.mucosa) + (jnp.asarray(cfg.mucosa_light) - jnp.asarray(cfg.mucosa)) * (
-        jnp.clip(1.6 * blotch - 0.3, 0.0, 1.0)
-    )
+    pale = jnp.clip(1.6 * blotch - 0.3, 0.0, 1.0)
+    base = [m + (ml - m) * pale for m, ml in zip(cfg.mucosa, cfg.mucosa_light, strict=True)]
     if cfg.vessel_width == 0.0:
-        return base
+        return tuple(base)
     # Ridges of noise (where it crosses 1/2) cut the wall along thin curves:
     # a branching network that reads as submucosal vessels.
     n = value_noise(3.0 * x + 5.0) + 0.5 * (value_noise(6.1 * x + 11.0) - 0.5)
@@ -149,7 +176,7 @@ def mucosa_albedo(cfg: ShadingConfig, point: jax.Array, footprint: jax.Array = 0
     period = cfg.texture_scale / 3.0
     lod = jnp.clip((0.4 * period - footprint) / (0.25 * period), 0.0, 1.0)
     strength = (s * s) * jnp.clip(1.4 - 1.2 * blotch, 0.0, 1.0) * lod
-    return base + (jnp.asarray(cfg.vessel) - base) * strength
+    return tuple(b + (v - b) * strength for b, v in zip(base, cfg.vessel, strict=True))
 
 
 # --------------------------------------------------------------------------
@@ -178,11 +205,18 @@ def radiance(
       (3,) float RGB, >= 0; 1 is the tone curve's knee. Scales as
       ``range_**-2`` (point light at the lens).
     """
-    albedo = mucosa_albedo(cfg, point, footprint)
-    cos_l = jnp.clip(-jnp.sum(normal * view), 0.0, 1.0)  # light = view direction
+    return jnp.stack(radiance_channels(cfg, point, normal, view, range_, footprint))
+
+
+def radiance_channels(cfg, point, normal, view, range_, footprint=0.0):
+    """``radiance`` as three () channels (see ``albedo_channels`` for why)."""
+    albedo = albedo_channels(cfg, point, footprint)
+    cos_l = jnp.clip(-dot3(normal, view), 0.0, 1.0)  # light = view direction
     spec = _power(cos_l, cfg.shininess)  # half vector = light = view
     irradiance = jnp.square(cfg.exposure_distance / jnp.maximum(range_, 1e-4))
-    return irradiance * (cfg.diffuse * cos_l * albedo + cfg.specular * spec)
+    diffuse = irradiance * cfg.diffuse * cos_l
+    highlight = irradiance * cfg.specular * spec
+    return tuple(diffuse * a + highlight for a in albedo)
 
 
 def shade(
@@ -205,14 +239,21 @@ def shade(
     Returns:
       (3,) float RGB in [0, 1].
     """
-    rad = radiance(cfg, point, normal, view, range_, footprint)
-    rad = rad * _power(cos_axis, cfg.vignetting)
-    # Soft-knee tone curve: linear for dim walls, saturating smoothly (and
-    # differentiably) for walls touching the lens.
-    tone = 1.0 - jnp.exp(-rad)
-    # The floor keeps the gamma curve's slope finite at black.
-    rgb = _power(jnp.maximum(tone, 1e-6), 1.0 / cfg.gamma)
-    return jnp.where(hit, rgb, 0.0)
+    return jnp.stack(shade_channels(cfg, point, normal, view, range_, cos_axis, hit, footprint))
+
+
+def shade_channels(cfg, point, normal, view, range_, cos_axis, hit, footprint=0.0):
+    """``shade`` as three () channels (see ``albedo_channels`` for why)."""
+    vignette = _power(cos_axis, cfg.vignetting)
+    out = []
+    for rad in radiance_channels(cfg, point, normal, view, range_, footprint):
+        # Soft-knee tone curve: linear for dim walls, saturating smoothly (and
+        # differentiably) for walls touching the lens.
+        tone = 1.0 - jnp.exp(-rad * vignette)
+        # The floor keeps the gamma curve's slope finite at black.
+        rgb = _power(jnp.maximum(tone, 1e-6), 1.0 / cfg.gamma)
+        out.append(jnp.where(hit, rgb, 0.0))
+    return tuple(out)
 
 
 def _power(x: jax.Array, e: float) -> jax.Array:

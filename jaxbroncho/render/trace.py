@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxbroncho.render.camera import CameraConfig
+from jaxbroncho.render.camera import CameraConfig, dot3
 
 
 @struct.dataclass
@@ -58,7 +58,7 @@ class Hit:
 
 
 def _safe_norm(v: jax.Array) -> jax.Array:
-    return jnp.sqrt(jnp.sum(v * v) + 1e-30)
+    return jnp.sqrt(dot3(v, v) + 1e-30)
 
 
 def trace_cone(
@@ -154,7 +154,7 @@ def trace_ray(
     hit = (jnp.abs(d) < cfg.hit_tol) & (t < far)
     # Newton step on d(origin + t dir) = 0; the wall is entered from the
     # lumen, so grad d . dir > 0; bound the slope so grazing rays stay put.
-    slope = jnp.maximum(jnp.sum(g * direction), 0.2 * scale * _safe_norm(g))
+    slope = jnp.maximum(dot3(g, direction), 0.2 * scale * _safe_norm(g))
     bound = 2.0 * jnp.abs(d) * inv_scale
     dt = jnp.clip(-d / slope, -bound, bound)
     t_hit = jnp.where(hit, t + dt, far)
