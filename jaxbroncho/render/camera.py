@@ -136,6 +136,15 @@ def pixel_direction_camera(cfg: CameraConfig, i: jax.Array, j: jax.Array) -> jax
     return jnp.stack([x, y, jnp.ones_like(x)])
 
 
+def to_world(rotation: jax.Array, v: jax.Array) -> jax.Array:
+    """``rotation @ v`` for a (3, 3) rotation and a (3,) vector, as products and sums.
+
+    (Under vmap a matrix-vector product is a batched dot, which XLA:CPU
+    hands to a library call and then transposes; see ``dot3``.)
+    """
+    return jnp.stack([dot3(rotation[k], v) for k in range(3)])
+
+
 def pixel_grid(cfg: CameraConfig) -> tuple[jax.Array, jax.Array]:
     """Row and column indices of all pixels: two (H, W) int32 arrays."""
     ii, jj = jnp.meshgrid(

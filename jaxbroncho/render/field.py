@@ -109,7 +109,7 @@ class RenderGrid:
     def nbytes(self) -> int:
         return int(self.data.size * self.data.dtype.itemsize + self.table.size * 4)
 
-    def _corners(self, p: jax.Array) -> tuple[list[jax.Array], list[jax.Array]]:
+    def _corners(self, p: jax.Array, one_read: bool = False) -> tuple[list, list]:
         """Corner samples and cell fractions at p (3,) metres.
 
         Returns eight () corner values, metres, in (dx, dy, dz) C order, and
@@ -118,6 +118,9 @@ class RenderGrid:
         under vmap, (3,)- and (8,)-vectors become (N, 3) and (N, 8) arrays
         whose strided minor axis keeps XLA:CPU from fusing the lookup into
         one vectorised loop (docs/render.md measures the difference).
+        ``one_read`` (cells layout) reads the eight corners as one (8,) row
+        instead: outside a loop, where the corners feed several kernels,
+        XLA:CPU would otherwise run eight gathers, each missing the cache.
         """
         ncell = [n * BRICK for n in self.table.shape]
         iu, f = [], []
@@ -134,6 +137,9 @@ class RenderGrid:
         flat = self.data.reshape(-1)
         if self.layout == "cells":
             cell = bid * BRICK**3 + (local[0] * BRICK + local[1]) * BRICK + local[2]
+            if one_read:
+                row = self.data.at[cell].get(mode="promise_in_bounds").astype(p.dtype)
+                return [row[k] for k in range(8)], f
             idx = [cell * 8 + k for k in range(8)]
         else:
             base = bid * APRON**3 + (local[0] * APRON + local[1]) * APRON + local[2]
@@ -153,7 +159,7 @@ class RenderGrid:
         corners (one read). It jumps slightly across cell faces; shading
         that wants smooth normals takes ``central_gradient`` instead.
         """
-        v, f = self._corners(p)
+        v, f = self._corners(p, one_read=True)
         return _trilinear_with_gradient(v, f, self.inv_spacing)
 
 

@@ -17,7 +17,13 @@ import jax
 import jax.numpy as jnp
 
 from jaxbroncho.airways.sdf import SDFGrid
-from jaxbroncho.render.camera import CameraConfig, dot3, pixel_direction_camera, pixel_grid
+from jaxbroncho.render.camera import (
+    CameraConfig,
+    dot3,
+    pixel_direction_camera,
+    pixel_grid,
+    to_world,
+)
 from jaxbroncho.render.field import GridField, central_gradient
 from jaxbroncho.render.overlay import (
     OverlayConfig,
@@ -56,14 +62,14 @@ def start_depths(cfg: CameraConfig, field, position: jax.Array, rotation: jax.Ar
 
     def cone(a, b):
         centre = pixel_direction_camera(cfg, a * k + 0.5 * k - 0.5, b * k + 0.5 * k - 0.5)
-        return trace_cone(cfg, field, position, rotation @ centre, spread)
+        return trace_cone(cfg, field, position, to_world(rotation, centre), spread)
 
     t = jax.vmap(cone)(ti.ravel(), tj.ravel()).reshape(cfg.height // k, cfg.width // k)
     return jnp.repeat(jnp.repeat(t, k, axis=0), k, axis=1)
 
 
 def _pixel_hit(cfg, field, position, rotation, i, j, t_start):
-    direction = rotation @ pixel_direction_camera(cfg, i, j)
+    direction = to_world(rotation, pixel_direction_camera(cfg, i, j))
     return trace_ray(cfg, field, position, direction, t_start), direction
 
 
