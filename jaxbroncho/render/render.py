@@ -160,18 +160,21 @@ def render(
     ii, jj = pixel_grid(cfg)
     t0 = start_depths(cfg, field, position, rotation)
     channels, depth = jax.vmap(pixel)(ii.ravel(), jj.ravel(), t0.ravel())
-    return _interleave(channels).reshape(cfg.shape + (3,)), depth.reshape(cfg.shape)
+    return _interleave(channels, depth).reshape(cfg.shape + (3,)), depth.reshape(cfg.shape)
 
 
-def _interleave(channels: tuple[jax.Array, ...]) -> jax.Array:
+def _interleave(channels: tuple[jax.Array, ...], filler: jax.Array) -> jax.Array:
     """Three (N,) channel planes -> (N, 3), channel last.
 
-    Written as updates of a zero image rather than ``jnp.stack``: XLA:CPU
-    fuses a stack's producers into it and then evaluates all of shading once
-    per output element, unvectorised (several times slower than shading
-    itself); updates keep shading a vectorised loop over pixels.
+    ``filler``: (N,) float, any values (overwritten): an array that is
+    computed anyway (the depth image), broadcast as the buffer the channels
+    are written into. ``jnp.stack`` here would make XLA:CPU fuse all of
+    shading into the stack and evaluate it per output element, unvectorised;
+    slice updates keep each channel a vectorised loop over pixels. A zero
+    buffer would not do: XLA turns an update of zeros into a pad, which has
+    the stack's problem.
     """
-    out = jnp.zeros(channels[0].shape + (len(channels),), channels[0].dtype)
+    out = jnp.broadcast_to(filler[:, None], filler.shape + (len(channels),))
     for c, plane in enumerate(channels):
         out = out.at[:, c].set(plane)
     return out
