@@ -183,7 +183,7 @@ def _trilinear_with_gradient(v, f, inv_h):
     gx = dxy0 + (dxy1 - dxy0) * fz
     gy = (x[2] - x[0]) + ((x[3] - x[1]) - (x[2] - x[0])) * fz
     gz = y1 - y0
-    return d, jnp.stack([gx, gy, gz]) * inv_h
+    return d, jnp.stack([gx * inv_h, gy * inv_h, gz * inv_h])
 
 
 def central_gradient(field, p: jax.Array, h: float) -> jax.Array:

@@ -140,7 +140,7 @@ def render(
     def pixel(i, j, t0):
         h, direction = _pixel_hit(cfg, field, position, rotation, i, j, t0)
         scale = jnp.sqrt(dot3(direction, direction))
-        view = direction / scale
+        view = jnp.stack([direction[k] / scale for k in range(3)])
         normal = h.normal
         if shading.smooth_normals:
             g = central_gradient(field, h.point, getattr(field, "spacing", 0.25e-3))

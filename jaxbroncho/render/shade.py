@@ -161,15 +161,17 @@ def albedo_channels(
     assembled: a stacked (3,) colour under vmap is an (N, 3) array, and
     XLA:CPU evaluates everything fused into it once per channel, unvectorised.
     """
-    x = point / cfg.texture_scale
-    blotch = value_noise(x)
+    x = [point[k] * (1.0 / cfg.texture_scale) for k in range(3)]
+    blotch = value_noise(jnp.stack(x))
     pale = jnp.clip(1.6 * blotch - 0.3, 0.0, 1.0)
     base = [m + (ml - m) * pale for m, ml in zip(cfg.mucosa, cfg.mucosa_light, strict=True)]
     if cfg.vessel_width == 0.0:
         return tuple(base)
     # Ridges of noise (where it crosses 1/2) cut the wall along thin curves:
     # a branching network that reads as submucosal vessels.
-    n = value_noise(3.0 * x + 5.0) + 0.5 * (value_noise(6.1 * x + 11.0) - 0.5)
+    n = value_noise(jnp.stack([3.0 * c + 5.0 for c in x])) + 0.5 * (
+        value_noise(jnp.stack([6.1 * c + 11.0 for c in x])) - 0.5
+    )
     ridge = jnp.abs(2.0 * n - 1.0)
     s = jnp.clip(1.0 - ridge / cfg.vessel_width, 0.0, 1.0)
     # Fewer vessels where the blotch noise is pale (they come and go).

@@ -87,10 +87,12 @@ def trace_cone(
     scale = _safe_norm(direction)
     t0 = jnp.asarray(cfg.near, origin.dtype)
 
+    # 0.9: margin for the trilinear field's slope slightly above one.
+    gain = 0.9 / (scale + spread)
+
     def step(_, t):
         r = -field.distance(origin + t * direction)
-        # 0.9: margin for the trilinear field's slope slightly above one.
-        return t + 0.9 * jnp.maximum(r - spread * t, 0.0) / (scale + spread)
+        return t + gain * jnp.maximum(r - spread * t, 0.0)
 
     t = jax.lax.fori_loop(0, cfg.cone_steps, step, t0)
     return jnp.minimum(t, cfg.far)
@@ -154,12 +156,17 @@ def trace_ray(
     hit = (jnp.abs(d) < cfg.hit_tol) & (t < far)
     # Newton step on d(origin + t dir) = 0; the wall is entered from the
     # lumen, so grad d . dir > 0; bound the slope so grazing rays stay put.
-    slope = jnp.maximum(dot3(g, direction), 0.2 * scale * _safe_norm(g))
+    # Component by component: consumers that slice the stacked point and
+    # normal then read the scalars (see ``dot3``).
+    g_norm = _safe_norm(g)
+    slope = jnp.maximum(dot3(g, direction), 0.2 * scale * g_norm)
     bound = 2.0 * jnp.abs(d) * inv_scale
     dt = jnp.clip(-d / slope, -bound, bound)
     t_hit = jnp.where(hit, t + dt, far)
-    normal = -g / _safe_norm(g)
+    inv_g = 1.0 / g_norm
     return Hit(
-        t=t_hit, hit=hit, point=origin + t_hit * direction, normal=normal, distance=d,
-        converged=hit | (t >= far),
+        t=t_hit, hit=hit,
+        point=jnp.stack([origin[k] + t_hit * direction[k] for k in range(3)]),
+        normal=jnp.stack([-g[k] * inv_g for k in range(3)]),
+        distance=d, converged=hit | (t >= far),
     )
