@@ -63,7 +63,7 @@ class CameraConfig:
     fov_deg: float = 110.0
     near: float = 0.5e-3
     far: float = 0.06
-    steps: int = 8
+    steps: int = 4
     relax: float = 1.0
     hit_tol: float = 1e-3
     cone_tile: int = 4
