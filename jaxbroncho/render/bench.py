@@ -54,8 +54,10 @@ def bench_render(
       fast: render from the scene's fast field (else the airway grid as is).
     Returns:
       dict with ``what``, ``batch``, ``seconds`` (one timed call),
-      ``per_s`` (frames per second), ``compile_s``, ``devices`` and the
-      camera's ``resolution`` and ``steps``.
+      ``per_s`` (frames per second), ``compile_s``, ``devices``,
+      ``cpu_ms_per_frame`` (process CPU time of the fastest call, all
+      threads, per frame: steadier than wall time on a shared machine) and
+      the camera's ``resolution`` and ``steps``.
     """
     cfg = cfg or CameraConfig()
     scene = load_scene(case)
@@ -67,16 +69,18 @@ def bench_render(
     t0 = time.perf_counter()
     jax.block_until_ready(fn(pos, rot))
     compile_s = time.perf_counter() - t0
-    best = float("inf")
+    best, cpu = float("inf"), float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(pos, rot))
         best = min(best, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
     return {
         "what": "render",
         "batch": batch,
         "seconds": best,
         "per_s": batch / best,
+        "cpu_ms_per_frame": 1e3 * cpu / batch,
         "compile_s": compile_s,
         "devices": [str(d) for d in jax.devices()],
         "resolution": [cfg.height, cfg.width],
