@@ -61,6 +61,18 @@ def _safe_norm(v: jax.Array) -> jax.Array:
     return jnp.sqrt(dot3(v, v) + 1e-30)
 
 
+def _ray_point(origin: jax.Array, direction: jax.Array):
+    """t -> origin + t * direction, (3,), from the six components.
+
+    The loops close over the components, not the (3,) vectors: under vmap a
+    vector is an (N, 3) loop operand, which XLA:CPU copies into its own
+    layout before the loop; three (N,) operands are read as they are.
+    """
+    o = [origin[k] for k in range(3)]
+    d = [direction[k] for k in range(3)]
+    return lambda t: jnp.stack([o[k] + t * d[k] for k in range(3)])
+
+
 def trace_cone(
     cfg: CameraConfig, field, origin: jax.Array, direction: jax.Array, spread: jax.Array
 ) -> jax.Array:
@@ -90,8 +102,10 @@ def trace_cone(
     # 0.9: margin for the trilinear field's slope slightly above one.
     gain = 0.9 / (scale + spread)
 
+    point = _ray_point(origin, direction)
+
     def step(_, t):
-        r = -field.distance(origin + t * direction)
+        r = -field.distance(point(t))
         return t + gain * jnp.maximum(r - spread * t, 0.0)
 
     t = jax.lax.fori_loop(0, cfg.cone_steps, step, t0)
@@ -120,8 +134,10 @@ def trace_ray(
     inv_scale = 1.0 / scale
     t0 = jnp.asarray(cfg.near if t_start is None else t_start, origin.dtype)
     far = jnp.asarray(cfg.far, origin.dtype)
+    point = _ray_point(origin, direction)
+
     def radius(t):
-        return -field.distance(origin + t * direction) * inv_scale  # z-depth units
+        return -field.distance(point(t)) * inv_scale  # z-depth units
 
     if cfg.relax == 1.0:
         # Plain sphere tracing: the surface is its fixed point, so converged
@@ -151,7 +167,7 @@ def trace_ray(
         init = (t0, jnp.asarray(1.0, origin.dtype), jnp.zeros_like(t0))
         t, _, _ = jax.lax.fori_loop(0, cfg.steps, relaxed, init)
 
-    p = origin + t * direction
+    p = point(t)
     d, g = field.distance_and_gradient(p)
     hit = (jnp.abs(d) < cfg.hit_tol) & (t < far)
     # Newton step on d(origin + t dir) = 0; the wall is entered from the
