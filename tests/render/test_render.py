@@ -207,3 +207,54 @@ def test_hit_mask_and_normals(fast):
     radial = -p[..., :2] / np.linalg.norm(p[..., :2], axis=-1, keepdims=True)
     cos = np.sum(n[..., :2] * radial, -1)  # wall normals face the axis
     assert np.median(cos) > 0.99
+
+
+def test_render_grid_layouts_agree_and_follow_the_field():
+    # Both layouts store the same float16 samples, read by different index
+    # arithmetic; both must give the same trilinear field, close to the source.
+    field = AnalyticField(CAPS, jnp.float32(0.02))
+    lo, hi = np.array([-8e-3, -8e-3, -0.05]), np.array([8e-3, 8e-3, -0.03])
+    cells = bake_render_grid(field, lo, hi, layout="cells")
+    pool = bake_render_grid(field, lo, hi, layout="pool")
+    rng = np.random.default_rng(0)
+    r = rng.uniform(R - 2e-3, R + 1e-3, 256)  # near the wall (the axis is a kink)
+    a = rng.uniform(0.0, 2 * np.pi, 256)
+    pts = jnp.asarray(np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-0.048, -0.032, 256)], 1),
+                      jnp.float32)
+    dc = jax.jit(jax.vmap(cells.distance))(pts)
+    dp = jax.jit(jax.vmap(pool.distance))(pts)
+    np.testing.assert_allclose(np.asarray(dc), np.asarray(dp), atol=1e-9)
+    exact = np.asarray(jax.vmap(field.distance)(pts))
+    assert np.abs(np.asarray(dc) - exact).max() < 0.05e-3
+    # The one-read gradient path gives the same value, and its gradient is the
+    # interpolant's own (autodiff of the eight-read path).
+    d1, g1 = jax.jit(jax.vmap(cells.distance_and_gradient))(pts)
+    np.testing.assert_allclose(np.asarray(d1), np.asarray(dc), atol=1e-9)
+    g_ad = jax.jit(jax.vmap(jax.grad(cells.distance)))(pts)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g_ad), atol=1e-4)
+
+
+def test_value_noise_is_the_lattice_hash_at_lattice_points():
+    from jaxbroncho.render.shade import value_noise
+
+    def mix(h):  # the 32-bit finaliser, in numpy
+        m = np.uint64(0xFFFFFFFF)
+        h = h ^ (h >> np.uint64(16))
+        h = (h * np.uint64(0x7FEB352D)) & m
+        h = h ^ (h >> np.uint64(15))
+        h = (h * np.uint64(0x846CA68B)) & m
+        h = h ^ (h >> np.uint64(16))
+        return float(h >> np.uint64(8)) / (1 << 24)
+
+    mul = [0x8DA6B343, 0xD8163841, 0xCB1AB31F]
+    for i in [(0, 0, 0), (1, -2, 3), (-7, 5, 11), (40, 41, -42)]:
+        h = np.uint64(0)
+        for k in range(3):
+            h ^= np.uint64((i[k] * mul[k]) & 0xFFFFFFFF)
+        got = float(value_noise(jnp.asarray(i, jnp.float32)))
+        assert got == pytest.approx(mix(h), abs=1e-6)
+    # Between lattice points it stays in [0, 1] and is continuous.
+    x = jnp.linspace(-3.0, 3.0, 601)
+    v = np.asarray(jax.vmap(lambda t: value_noise(jnp.stack([t, 0.3 * t, 0.7 - t])))(x))
+    assert v.min() >= 0.0 and v.max() <= 1.0
+    assert np.abs(np.diff(v)).max() < 0.05
