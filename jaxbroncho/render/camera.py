@@ -63,7 +63,7 @@ class CameraConfig:
     fov_deg: float = 110.0
     near: float = 0.5e-3
     far: float = 0.06
-    steps: int = 8
+    steps: int = 4
     relax: float = 1.0
     hit_tol: float = 1e-3
     cone_tile: int = 4
@@ -112,6 +112,16 @@ class CameraConfig:
         return (self.height, self.width)
 
 
+def dot3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a . b of two (3,) vectors -> (), as products and sums.
+
+    Under vmap, ``jnp.sum(a * b)`` or ``jnp.dot`` on 3-vectors lower to
+    reductions over a minor axis of 3, which XLA:CPU runs as separate,
+    unvectorised kernels; products and sums fuse with their neighbours.
+    """
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def pixel_direction_camera(cfg: CameraConfig, i: jax.Array, j: jax.Array) -> jax.Array:
     """Un-normalised ray direction of pixel (i, j) in the camera frame.
 
@@ -124,6 +134,15 @@ def pixel_direction_camera(cfg: CameraConfig, i: jax.Array, j: jax.Array) -> jax
     x = (jnp.asarray(j, jnp.float32) + 0.5 - 0.5 * cfg.width) / cfg.focal
     y = (jnp.asarray(i, jnp.float32) + 0.5 - 0.5 * cfg.height) / cfg.focal
     return jnp.stack([x, y, jnp.ones_like(x)])
+
+
+def to_world(rotation: jax.Array, v: jax.Array) -> jax.Array:
+    """``rotation @ v`` for a (3, 3) rotation and a (3,) vector, as products and sums.
+
+    (Under vmap a matrix-vector product is a batched dot, which XLA:CPU
+    hands to a library call and then transposes; see ``dot3``.)
+    """
+    return jnp.stack([dot3(rotation[k], v) for k in range(3)])
 
 
 def pixel_grid(cfg: CameraConfig) -> tuple[jax.Array, jax.Array]:

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jaxbroncho.render.camera import CameraConfig
+from jaxbroncho.render.camera import CameraConfig, dot3
 
 
 @struct.dataclass
@@ -58,7 +58,19 @@ class Hit:
 
 
 def _safe_norm(v: jax.Array) -> jax.Array:
-    return jnp.sqrt(jnp.sum(v * v) + 1e-30)
+    return jnp.sqrt(dot3(v, v) + 1e-30)
+
+
+def _ray_point(origin: jax.Array, direction: jax.Array):
+    """t -> origin + t * direction, (3,), from the six components.
+
+    The loops close over the components, not the (3,) vectors: under vmap a
+    vector is an (N, 3) loop operand, which XLA:CPU copies into its own
+    layout before the loop; three (N,) operands are read as they are.
+    """
+    o = [origin[k] for k in range(3)]
+    d = [direction[k] for k in range(3)]
+    return lambda t: jnp.stack([o[k] + t * d[k] for k in range(3)])
 
 
 def trace_cone(
@@ -87,10 +99,14 @@ def trace_cone(
     scale = _safe_norm(direction)
     t0 = jnp.asarray(cfg.near, origin.dtype)
 
+    # 0.9: margin for the trilinear field's slope slightly above one.
+    gain = 0.9 / (scale + spread)
+
+    point = _ray_point(origin, direction)
+
     def step(_, t):
-        r = -field.distance(origin + t * direction)
-        # 0.9: margin for the trilinear field's slope slightly above one.
-        return t + 0.9 * jnp.maximum(r - spread * t, 0.0) / (scale + spread)
+        r = -field.distance(point(t))
+        return t + gain * jnp.maximum(r - spread * t, 0.0)
 
     t = jax.lax.fori_loop(0, cfg.cone_steps, step, t0)
     return jnp.minimum(t, cfg.far)
@@ -118,8 +134,10 @@ def trace_ray(
     inv_scale = 1.0 / scale
     t0 = jnp.asarray(cfg.near if t_start is None else t_start, origin.dtype)
     far = jnp.asarray(cfg.far, origin.dtype)
+    point = _ray_point(origin, direction)
+
     def radius(t):
-        return -field.distance(origin + t * direction) * inv_scale  # z-depth units
+        return -field.distance(point(t)) * inv_scale  # z-depth units
 
     if cfg.relax == 1.0:
         # Plain sphere tracing: the surface is its fixed point, so converged
@@ -149,17 +167,22 @@ def trace_ray(
         init = (t0, jnp.asarray(1.0, origin.dtype), jnp.zeros_like(t0))
         t, _, _ = jax.lax.fori_loop(0, cfg.steps, relaxed, init)
 
-    p = origin + t * direction
+    p = point(t)
     d, g = field.distance_and_gradient(p)
     hit = (jnp.abs(d) < cfg.hit_tol) & (t < far)
     # Newton step on d(origin + t dir) = 0; the wall is entered from the
     # lumen, so grad d . dir > 0; bound the slope so grazing rays stay put.
-    slope = jnp.maximum(jnp.sum(g * direction), 0.2 * scale * _safe_norm(g))
+    # Component by component: consumers that slice the stacked point and
+    # normal then read the scalars (see ``dot3``).
+    g_norm = _safe_norm(g)
+    slope = jnp.maximum(dot3(g, direction), 0.2 * scale * g_norm)
     bound = 2.0 * jnp.abs(d) * inv_scale
     dt = jnp.clip(-d / slope, -bound, bound)
     t_hit = jnp.where(hit, t + dt, far)
-    normal = -g / _safe_norm(g)
+    inv_g = 1.0 / g_norm
     return Hit(
-        t=t_hit, hit=hit, point=origin + t_hit * direction, normal=normal, distance=d,
-        converged=hit | (t >= far),
+        t=t_hit, hit=hit,
+        point=jnp.stack([origin[k] + t_hit * direction[k] for k in range(3)]),
+        normal=jnp.stack([-g[k] * inv_g for k in range(3)]),
+        distance=d, converged=hit | (t >= far),
     )
