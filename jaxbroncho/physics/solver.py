@@ -19,10 +19,14 @@ potential energy (Armijo), else the one that lowers |r|^2 most; iterations
 stop when max |r| < tol + rtol * L sum|W|.
 
 ``stall_search`` wraps Newton in a continuation on the actuation that models
-force-limited actuators: a command that would load the wall beyond
-``force_limit`` (or that Newton cannot reach within ``trial_iters``) is cut
-back to 1/2, 1/4 or none of the change, so the wall is never loaded beyond
-the limit and deep penetrations cannot build up.
+force-limited actuators: a linear prediction at the previous shape picks the
+largest of 1, 1/2, 1/4 or none of the commanded change that keeps the wall
+below ``force_limit`` and gives the warm start; a part whose converged shape
+still loads the wall beyond the limit (or that Newton cannot reach within
+``trial_iters``) is cut back to the next one, so the wall is never loaded
+beyond the limit and deep penetrations cannot build up. The evaluation of
+the accepted line-search point is the next iteration's, so an iteration
+costs one Jacobian and three residual evaluations.
 
 The solution is differentiated implicitly (``jax.lax.custom_root``): the
 tangent solves J dtheta = -dr/dparams with the exact Jacobian of r at the
@@ -36,6 +40,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from jaxbroncho.airways.sdf import SDFGrid
 from jaxbroncho.physics import rod
@@ -99,7 +104,7 @@ def _chain_gram(upper_l, upper_r, lower_l, lower_r):
     return jnp.where(ja[:, None] <= ja[None, :], up, lo)
 
 
-def _jacobian(lay, kin, phi, normal, dwall, w, kc):
+def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc):
     """Contact (2N, 2N) and geometric-stiffness (2N, 2N) parts of dr/dtheta.
 
     The contact part is bending + sum_m J_m^T C_m J_m with J_m = dp_m/dtheta
@@ -111,13 +116,15 @@ def _jacobian(lay, kin, phi, normal, dwall, w, kc):
     geometric part is the closed form A_a^T (S_b - tr S_b I) A_b.
 
     Args:
+      touching: (M,) bool, the samples whose normal stiffness counts
+        (phi > 0 for the exact Jacobian).
       dwall: (dn (M, 3, 3) 1/m, dphi (M, 3)) from ``wall.gaps``.
     """
     dn, dphi = dwall
     n = lay.h.shape[0]
     x = kin.nodes[:-1]
     axes = kin.axes  # (N, 3, 2)
-    act = (phi > 0.0).astype(phi.dtype) * kc
+    act = touching.astype(phi.dtype) * kc
     c = (act[:, None, None] * normal[:, :, None] * dphi[:, None, :]
          + (kc * jnp.maximum(phi, 0.0))[:, None, None] * dn)  # (M, 3, 3)
     ct = jnp.swapaxes(c, -1, -2)
@@ -151,191 +158,271 @@ def _jacobian(lay, kin, phi, normal, dwall, w, kc):
     return h_gn, geo
 
 
+@struct.dataclass
+class _Eval:
+    """Everything one residual evaluation at (theta, layout) produces.
+
+    kin: ``rod.Kinematics``; phi (M,) m; normal (M, 3); dn (M, 3, 3) 1/m;
+    dphi (M, 3); w (M, 3) N (``_loads``); r (N, 2) N m (``_residual``).
+    """
+
+    kin: rod.Kinematics
+    phi: jax.Array
+    normal: jax.Array
+    dn: jax.Array
+    dphi: jax.Array
+    w: jax.Array
+    r: jax.Array
+
+
+def _select(c, a, b):
+    """Pytree ``where``: a where the () bool c holds, else b."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
 class _Problem:
     """One solve's fixed data (a plain closure inside one trace, not a pytree)."""
 
-    def __init__(self, model, grid, lay, entry, base, tip_force):
-        self.model, self.grid, self.lay = model, grid, lay
+    def __init__(self, model, grid, entry, base, tip_force):
+        self.model, self.grid = model, grid
         self.entry, self.base, self.tip_force = entry, base, tip_force
 
-    def kin(self, theta):
-        return rod.forward(theta, self.lay.h, self.entry, self.base)
-
-    def _eval(self, theta):
-        k = self.kin(theta)
-        phi, normal, dn, dphi = gaps(self.grid, k.samples, self.lay.radius)
+    def eval(self, theta, lay) -> _Eval:
+        k = rod.forward(theta, lay.h, self.entry, self.base)
+        phi, normal, dn, dphi = gaps(self.grid, k.samples, lay.radius)
         w = _loads(phi, normal, self.model.contact_stiffness, self.tip_force)
-        return k, phi, normal, (dn, dphi), w, _residual(theta, self.lay, k, w)
+        return _Eval(k, phi, normal, dn, dphi, w, _residual(theta, lay, k, w))
 
-    def energy(self, theta, kin, phi):
+    def energy(self, theta, lay, ev):
         """() J: bending + contact penalty + tip-load potential energy."""
-        lay, kc = self.lay, self.model.contact_stiffness
+        kc = self.model.contact_stiffness
         bend = 0.5 * jnp.sum(lay.stiffness[:, None] * (theta - lay.rest) ** 2)
-        return (bend + 0.5 * kc * jnp.sum(jnp.maximum(phi, 0.0) ** 2)
-                - jnp.dot(self.tip_force, kin.nodes[-1]))
+        return (bend + 0.5 * kc * jnp.sum(jnp.maximum(ev.phi, 0.0) ** 2)
+                - jnp.dot(self.tip_force, ev.kin.nodes[-1]))
 
-    def residual(self, theta):
-        return self._eval(theta)[-1]
-
-    def tolerance(self, w):
+    def tolerance(self, lay, w):
         """() N m: tol + rtol * L * sum_m |W_m| (the residual's rounding floor)."""
-        scale = self.lay.arc[-1] * jnp.sum(jnp.sqrt(jnp.sum(w * w, axis=-1)))
+        scale = lay.arc[-1] * jnp.sum(jnp.sqrt(jnp.sum(w * w, axis=-1)))
         return self.model.tol + self.model.rtol * scale
 
-    def newton_step(self, theta, mu):
-        """One Levenberg-Marquardt-damped Newton step.
+    def converged(self, lay, ev):
+        """(() bool residual under tolerance, () max |r| N m, () largest contact force N)."""
+        res = jnp.max(jnp.abs(ev.r))
+        fmax = jnp.max(self.model.contact_stiffness * jnp.maximum(ev.phi, 0.0))
+        return res <= self.tolerance(lay, ev.w), res, fmax
 
-        Returns (new theta, converged at theta, next damping, () largest
-        contact force at theta in N, () max |r| at theta in N m). A step is taken only if it lowers
-        |r|^2; otherwise the damping grows tenfold.
-        """
+    def direction(self, theta, lay, ev, mu):
+        """(N, 2) rad: the Levenberg-Marquardt-damped Newton step, capped per joint."""
         model = self.model
-        k, phi, normal, dn, w, r = self._eval(theta)
-        res = jnp.max(jnp.abs(r))
-        done = res <= self.tolerance(w)
-        h_gn, geo = _jacobian(self.lay, k, phi, normal, dn, w, model.contact_stiffness)
+        h_gn, geo = _jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                              ev.w, model.contact_stiffness)
         diag = jnp.abs(jnp.diag(h_gn))
         mat = h_gn + geo + jnp.diag(mu * diag)
-        rv = r.reshape(-1)
-        d = jnp.linalg.solve(mat, -rv).reshape(theta.shape)
-        ok = jnp.all(jnp.isfinite(d))
-        d = jnp.where(ok, d, 0.0)
+        d = jnp.linalg.solve(mat, -ev.r.reshape(-1)).reshape(theta.shape)
+        d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
         big = jnp.max(jnp.abs(d))
-        d = d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
-        trials = [self._eval(theta + a * d) for a in _ALPHAS]
-        merits = jnp.stack([jnp.sum(t[-1] ** 2) for t in trials])
-        energies = jnp.stack([self.energy(theta + a * d, t[0], t[1])
-                              for a, t in zip(_ALPHAS, trials, strict=True)])
+        return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
+
+    def line_search(self, theta, lay, ev, d, mu, restart, restart_lay, do_restart):
+        """Take the step d by a three-point line search, or restart.
+
+        Returns (theta', its ``_Eval``, next damping). The longest step that
+        lowers the potential energy (Armijo) is taken, else the one that lowers
+        |r|^2 most; if none does, theta stays and the damping grows tenfold.
+        Where ``do_restart`` (() bool) holds, theta' is ``restart`` (N, 2) on
+        ``restart_lay`` instead: it takes the first trial's evaluation, since
+        under vmap every evaluation is paid for anyway.
+        """
+        trials = [theta + a * d for a in _ALPHAS]
+        first = jnp.where(do_restart, restart, trials[0])
+        evals = ([self.eval(first, _select(do_restart, restart_lay, lay))]
+                 + [self.eval(t, lay) for t in trials[1:]])
+        restart_ev = evals[0]
+        merits = jnp.stack([jnp.sum(e.r ** 2) for e in evals])
+        energies = jnp.stack([self.energy(t, lay, e) for t, e in zip(trials, evals, strict=True)])
         # Penalty contact makes r only C0, so |r|^2 can rise along a good
         # Newton step that closes a contact; the energy is C1 and falls along
         # any descent step. Take the longest step that lowers the energy
         # (Armijo), else the best step that lowers |r|^2 (the energy stops
         # resolving changes in float32 close to the root).
-        e0 = self.energy(theta, k, phi)
+        rv = ev.r.reshape(-1)
+        e0 = self.energy(theta, lay, ev)
         slope = jnp.sum(rv * d.reshape(-1))
         alphas = jnp.asarray(_ALPHAS, theta.dtype)
         armijo = (energies <= e0 + 1e-4 * alphas * slope) & (slope < 0)
         by_merit = jnp.argmin(merits)
         pick = jnp.where(jnp.any(armijo), jnp.argmax(armijo), by_merit)
-        alpha = alphas[pick]
-        accept = ok & (jnp.any(armijo) | (merits[by_merit] < jnp.sum(rv * rv))) & ~done
+        accept = jnp.any(armijo) | (merits[by_merit] < jnp.sum(rv * rv))
+        new_theta, new_ev = trials[-1], evals[-1]
+        for i in range(len(_ALPHAS) - 2, -1, -1):
+            new_theta = jnp.where(pick == i, trials[i], new_theta)
+            new_ev = _select(pick == i, evals[i], new_ev)
         mu_next = jnp.where(accept, jnp.where(pick == 0, mu * 0.1, mu), mu * 10.0)
-        mu_next = jnp.clip(mu_next, _MU_MIN, _MU_MAX)
-        fmax = jnp.max(model.contact_stiffness * jnp.maximum(phi, 0.0))
-        return jnp.where(accept, theta + alpha * d, theta), done, mu_next, fmax, res
+        theta_next = jnp.where(do_restart, restart, jnp.where(accept, new_theta, theta))
+        ev_next = _select(do_restart, restart_ev, _select(accept, new_ev, ev))
+        mu_next = jnp.where(do_restart, _MU_START, jnp.clip(mu_next, _MU_MIN, _MU_MAX))
+        return theta_next, ev_next, mu_next.astype(mu.dtype)
 
-    def newton(self, theta0):
-        """Iterate to the tolerance: (theta, () int32 iterations that moved the rod)."""
 
-        def cond(c):
-            _, it, done, _ = c
-            return (it < self.model.max_iters) & ~done
+def _predicted_gap(kin, phi, dphi, d):
+    """(M,) m: phi after the step d, linearised: phi + dphi . dp_m(d).
 
-        def body(c):
-            theta, it, _, mu = c
-            new, done, mu, _, _ = self.newton_step(theta, mu)
-            return new, it + (~done).astype(jnp.int32), done, mu
-
-        dt = theta0.dtype
-        init = (theta0, jnp.int32(0), jnp.array(False), jnp.asarray(_MU_START, dt))
-        theta, it, _, _ = jax.lax.while_loop(cond, body, init)
-        return theta, it
+    Joint j turns everything past it about the world axis w_j = A_j d_j
+    through x_j, so sample m on element e moves by
+    (sum_{j<=e} w_j) x p_m - sum_{j<=e} w_j x x_j (prefix sums, O(N)).
+    """
+    om = jnp.einsum("jip,jp->ji", kin.axes, d)
+    big = jnp.repeat(jnp.cumsum(om, 0), 2, axis=0)
+    gam = jnp.repeat(jnp.cumsum(jnp.cross(om, kin.nodes[:-1]), 0), 2, axis=0)
+    dp = jnp.cross(big, kin.samples) - gam
+    return phi + jnp.sum(dphi * dp, axis=-1)
 
 
 def _lerp(a: Actuation, b: Actuation, t) -> Actuation:
     return Actuation.from_vector(a.vector + t * (b.vector - a.vector))
 
 
-def stall_search(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
+def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
                  base: jax.Array, tip_force: jax.Array):
     """Largest admissible fraction of the commanded actuation change, and its shape.
 
     The feeder is force limited and the tendons are tension limited, so a
     robot that is blocked by the wall stalls instead of loading it without
-    bound. Modelled as continuation with backtracking on the actuation: the
-    move from ``state.solved_actuation`` to ``state.actuation`` is tried at
-    the fractions ``_FRACTIONS`` (1, 1/2, 1/4, 0) in turn; a fraction is
-    accepted when Newton converges within ``model.trial_iters`` iterations
-    and the largest contact force stays below
-    max(``model.force_limit``, the force the robot already holds). Fraction
-    0 is the previous equilibrium and is always accepted once converged.
-    All trials share one ``while_loop`` bounded by ``model.max_iters``
-    Newton iterations in total.
+    bound. Modelled as continuation with backtracking on the actuation over
+    the fractions ``_FRACTIONS`` (1, 1/2, 1/4, 0) of the move from
+    ``state.solved_actuation`` to ``state.actuation``. The move is first
+    linearised at the previous shape (``_predicted_gap``); where that
+    prediction reaches max(``model.force_limit``, the force the robot
+    already holds) the search starts at the largest fraction below it, and
+    the linear solution is the warm start (better than carrying the old
+    curvature over, because it already leans on the wall). A fraction is
+    replaced by the next smaller one when its converged shape still loads
+    the wall beyond the limit, when its iterate exceeds ``_EARLY_OVER`` x
+    the limit after two iterations, or when Newton has not converged within
+    ``model.trial_iters``. Fraction 0 is the previous layout and is always
+    accepted once converged.
+
+    All of it shares one ``while_loop`` of at most ``model.max_iters`` Newton
+    iterations (under ``vmap`` the batch runs until its slowest robot is
+    done). A solve that has not met the tolerance within that returns its
+    last iterate with ``converged`` False; the next ``solve`` carries on
+    from it.
 
     Returns:
       frac: () float in [0, 1], the accepted fraction (piecewise constant in
         the inputs).
       theta: (N, 2) rad, the shape found (a warm start for ``equilibrium``).
       iterations: () int32, Newton iterations spent.
-      converged: () bool, the accepted shape met the tolerance.
-      residual: () float, N m, max |r| of the last shape evaluated (the
-        accepted one when ``converged``). It is returned rather than
-        re-evaluated: with contact stiffness 2e4 N/m the float32 rounding of
-        positions (~1e-8 m) moves r by ~1e-5 N m between two evaluations of
-        the same shape, the size of ``tol``.
+      converged: () bool, the returned shape meets the residual tolerance.
+      residual: () float, N m, max |r| of the returned shape. It is the
+        loop's own evaluation of that shape rather than a new one: with
+        contact stiffness 2e4 N/m the float32 rounding of positions (~1e-8
+        m) moves r by ~1e-5 N m between two evaluations of the same shape,
+        the size of ``tol``.
     """
     dt = state.theta.dtype
     prev, cmd = state.solved_actuation, state.actuation
     fracs = jnp.asarray(_FRACTIONS, dt)
     last = len(_FRACTIONS) - 1
-    limit = jnp.maximum(model.force_limit, jnp.max(state.contact_force))
+    kc = model.contact_stiffness
+    held = jnp.where(state.converged, jnp.max(state.contact_force), 0.0)
+    limit = jnp.maximum(model.force_limit, held)
+    prob = _Problem(model, grid, entry, base, tip_force)
 
-    def problem(k):
-        lay = rod.layout(model, _lerp(prev, cmd, fracs[k]))
-        return lay, _Problem(model, grid, lay, entry, base, tip_force)
+    def lay_of(k):
+        return rod.layout(model, _lerp(prev, cmd, fracs[k]))
 
-    def guess(k):
+    def guess(k, lay):
         # Fraction 0 is the previous layout: start exactly at the previous
         # shape (remapping it would add rounding that can exceed tol).
-        lay, _ = problem(k)
-        return jnp.where(fracs[k] == 0.0, state.theta,
-                         rod.remap(state.theta, state.rest, state.arc, lay))
+        return jnp.where(fracs[k] == 0.0, state.theta, state.theta + fracs[k] * v_pred)
+
+    # Predict the part of the command at which the largest contact force
+    # reaches the limit, linearised at the previous shape: along the move
+    # (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt, and
+    # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``_predicted_gap``).
+    # Pass 1 uses the contacts of the previous shape; a sample it sees
+    # closing its gap is free until then (at t_c) and held by the wall's
+    # stiffness after it, at the rate of pass 2, which counts it as touching.
+    lay_prev = lay_of(last)
+
+    def at(t):
+        return prob.eval(state.theta, rod.layout(model, _lerp(prev, cmd, t)))
+
+    ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
+
+    def rate(active):
+        h_gn, geo = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
+                              (ev_p.dn, ev_p.dphi), ev_p.w, kc)
+        mat = h_gn + geo + jnp.diag(_MU_MIN * jnp.abs(jnp.diag(h_gn)))
+        v = jnp.linalg.solve(mat, -ev_t.r.reshape(-1)).reshape(state.theta.shape)
+        v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
+        return v, _predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
+
+    touching = ev_p.phi > 0.0
+    _, rise1 = rate(touching)
+    closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
+    v_pred, rise2 = rate(touching | closes)
+    t_close = jnp.where(closes, -ev_p.phi / jnp.where(closes, rise1, 1.0), 0.0)
+    reach = limit / kc - jnp.maximum(ev_p.phi, 0.0)
+    grows = (touching | closes) & (rise2 > 0)
+    t_m = jnp.where(grows, t_close + reach / jnp.where(grows, rise2, 1.0), 1.0)
+    t_m = jnp.where(jnp.isfinite(t_m), t_m, 1.0)
+    k_start = jnp.sum(fracs > jnp.clip(jnp.min(t_m), 0.0, 1.0)).astype(jnp.int32)
 
     def cond(c):
-        _, _, _, total, _, done, _ = c
+        _, _, _, _, total, _, done = c
         return (total < model.max_iters) & ~done
 
     def body(c):
-        theta, k, it, total, mu, _, _ = c
-        _, prob = problem(k)
-        new, conv, mu, fmax, res = prob.newton_step(theta, mu)
+        theta, ev, k, it, total, mu, _ = c
+        lay = lay_of(k)
+        conv, _, fmax = prob.converged(lay, ev)
         accept = conv & ((fmax <= limit) | (k == last))
+        d = prob.direction(theta, lay, ev, mu)
         # A trial whose iterate loads the wall far past the limit after two
         # iterations will not come back under it: give up on it early.
         over = (fmax > limit) & (conv | ((it >= 2) & (fmax > _EARLY_OVER * limit)))
-        # Keep the last iteration of the budget for fraction 0 (no move).
-        out_of_budget = total + 2 >= model.max_iters
-        reject = ~accept & (k < last) & (over | (it + 1 >= model.trial_iters) | out_of_budget)
-        k_next = jnp.where(reject & out_of_budget, last, jnp.where(reject, k + 1, k))
-        theta_next = jnp.where(accept, theta, jnp.where(reject, guess(k_next), new))
-        mu_next = jnp.where(reject, jnp.asarray(_MU_START, dt), mu)
-        it_next = jnp.where(reject, 0, it + 1)
-        return (theta_next, k_next, it_next, total + (~accept).astype(jnp.int32), mu_next,
-                accept, res)
+        reject = ~accept & (k < last) & (over | (it + 1 >= model.trial_iters))
+        k_next = jnp.where(reject, k + 1, k)
+        lay_next = lay_of(k_next)
+        g = guess(k_next, lay_next)
+        stepped, ev_s, mu_next = prob.line_search(theta, lay, ev, d, mu, g, lay_next, reject)
+        theta_next = jnp.where(accept, theta, stepped)
+        ev_next = _select(accept, ev, ev_s)
+        lay_n = _select(reject, lay_next, lay)
+        conv_n, _, fmax_n = prob.converged(lay_n, ev_next)
+        k_new = k_next
+        done = conv_n & ((fmax_n <= limit) | (k_new == last))
+        return (theta_next, ev_next, k_new, jnp.where(reject, 0, it + 1),
+                total + (~accept).astype(jnp.int32), mu_next, done)
 
-    init = (guess(0), jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
-            jnp.array(False), jnp.asarray(jnp.inf, dt))
-    theta, k, _, total, _, done, res = jax.lax.while_loop(cond, body, init)
-    return fracs[k], theta, total, done, res
+    lay0 = lay_of(k_start)
+    theta0 = guess(k_start, lay0)
+    ev0 = prob.eval(theta0, lay0)
+    conv0, _, fmax0 = prob.converged(lay0, ev0)
+    init = (theta0, ev0, k_start, jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
+            conv0 & ((fmax0 <= limit) | (k_start == last)))
+    theta, ev, k, _, total, _, _ = jax.lax.while_loop(cond, body, init)
+    conv, res, _ = prob.converged(lay_of(k), ev)
+    return fracs[k], theta, total, conv, res
 
 
-def equilibrium(model: RobotModel, grid: SDFGrid, lay: rod.Layout, theta0: jax.Array,
-                entry: jax.Array, entry_dir: jax.Array, tip_force: jax.Array,
-                iterate: bool = True):
-    """Equilibrium joint rotations, implicitly differentiable.
+def equilibrium(model: RobotModel, grid, lay: rod.Layout, theta: jax.Array,
+                entry: jax.Array, entry_dir: jax.Array, tip_force: jax.Array):
+    """Attach the implicit derivative of the root to ``theta`` (found by ``stall_search``).
 
     Args:
-      lay: layout of the commanded actuation.
-      theta0: (N, 2) rad: warm start.
+      lay: layout of the accepted actuation.
+      theta: (N, 2) rad: the root (r(theta) ~ 0 on ``lay``).
       entry: (3,) m, entry_dir: (3,) unit, world frame.
       tip_force: (3,) N, world frame.
-      iterate: static; False takes ``theta0`` as the root (it was found by
-        ``stall_search``) and only attaches the implicit derivative.
     Returns:
-      theta (N, 2) rad, iterations () int32, and the problem closure.
+      theta (N, 2) rad, differentiable in the parameters through
+      dtheta = -J^{-1} dr/dparams, and the problem closure.
     """
-    prob = _Problem(model, grid, lay, entry, rod.base_frame(entry_dir), tip_force)
-    shape = theta0.shape
+    prob = _Problem(model, grid, entry, rod.base_frame(entry_dir), tip_force)
+    shape = theta.shape
 
     def tangent_solve(lin, y):
         # lin is linear: materialise it once (the exact Jacobian of r).
@@ -343,14 +430,11 @@ def equilibrium(model: RobotModel, grid: SDFGrid, lay: rod.Layout, theta0: jax.A
         mat = jax.vmap(lin)(eye).reshape(y.size, y.size).T
         return jnp.linalg.solve(mat, y.reshape(-1)).reshape(shape)
 
-    def newton(_, x0):
-        if not iterate:
-            return x0, jnp.zeros((), x0.dtype)
-        theta, it = prob.newton(x0)
-        return theta, it.astype(x0.dtype)  # float aux: custom_root gives it a zero tangent
+    def residual(t):
+        return prob.eval(t, lay).r
 
-    theta, it = jax.lax.custom_root(prob.residual, theta0, newton, tangent_solve, has_aux=True)
-    return theta, it.astype(jnp.int32), prob
+    root = jax.lax.custom_root(residual, theta, lambda _, x0: x0, tangent_solve)
+    return root, prob
 
 
 def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
@@ -378,11 +462,11 @@ def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
     frac, theta0, it, done, residual = stall_search(model, grid, state, entry, base, tip_force)
     act = _lerp(state.solved_actuation, state.actuation, frac)
     lay = rod.layout(model, act)
-    theta, _, prob = equilibrium(model, grid, lay, theta0, entry, entry_dir, tip_force,
-                                 iterate=False)
-    kin, phi, _, _, _, r = prob._eval(theta)
+    theta, prob = equilibrium(model, grid, lay, theta0, entry, entry_dir, tip_force)
+    ev = prob.eval(theta, lay)
+    kin, phi = ev.kin, ev.phi
     finite = (jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(kin.nodes))
-              & jnp.all(jnp.isfinite(r)))
+              & jnp.all(jnp.isfinite(ev.r)))
     new = state.replace(
         actuation=act,
         solved_actuation=act,
