@@ -21,7 +21,8 @@ def bench_physics(args) -> dict:
     """Vmapped quasi-static steps with contact under random actions, and the MuJoCo peer.
 
     JAX: one jitted ``vmap(step)`` over the batch per env step (warm-started
-    Newton to the residual tolerance, contact against the SDF), timed over
+    Newton to the residual tolerance, contact against the airway's
+    ``ContactField``), timed over
     ``--steps`` env steps after a compile step and ``--warmup`` untimed steps
     (so the robots are inside the airway, many of them touching the wall).
     Peer: ``physics.peer``, one catheter on one thread, each env step = one
@@ -31,8 +32,10 @@ def bench_physics(args) -> dict:
     from jaxbroncho.physics import RobotConfig, init_state, make_model, step
     from jaxbroncho.physics.peer import bench_peer
     from jaxbroncho.physics.validate import default_airway, random_actions
+    from jaxbroncho.physics.wall import contact_field
 
     grid, entry, entry_dir, name = default_airway()
+    grid = contact_field(grid)  # baked once per airway, outside the timing
     cfg = RobotConfig()
     model = make_model(cfg)
     s0 = jax.jit(init_state)(model, grid, entry, entry_dir)
@@ -77,7 +80,8 @@ def bench_physics(args) -> dict:
         "mean_iterations": float(jnp.mean(states.iterations)),
         "converged_fraction": float(jnp.mean(jnp.stack(conv))),
         "jax_stepping": "jit(vmap(step)) per env step; Newton to tolerance with the "
-                        "actuator stall search, <= max_iters iterations in all",
+                        "actuator stall search, <= max_iters iterations in all; "
+                        "wall from the baked ContactField",
         "peer_stepping": f"1 thread; per action mj_step x {peer['peer_substeps']} (1 ms, "
                          "implicitfast) to rest",
         "peer_max_qvel_after_step": peer["peer_max_qvel_after_step"],

@@ -26,12 +26,13 @@ from jaxbroncho.physics.robot import (
 )
 from jaxbroncho.physics.solver import solve
 from jaxbroncho.physics.state import RobotState
-from jaxbroncho.physics.wall import free_space_grid
+from jaxbroncho.physics.wall import ContactField, contact_field, free_space_grid
 
 __all__ = [
     "ACTION_NAMES",
     "NUM_ACTIONS",
     "Actuation",
+    "ContactField",
     "RobotConfig",
     "RobotModel",
     "RobotState",
@@ -39,6 +40,7 @@ __all__ = [
     "apply_actuation",
     "backbone",
     "contact_force_max",
+    "contact_field",
     "contact_force_mean",
     "free_space_grid",
     "init_state",

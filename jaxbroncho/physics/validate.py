@@ -13,7 +13,8 @@ line) with:
 * ``large_deflection_rel_err``: tip load with P L^2 / EI = 3 against the
   elastica (scipy ``solve_bvp``), same norm as the arc.
 * ``max_penetration_mm``, ``converged_fraction``, ``nan_steps``: over random
-  action rollouts in the default airway (insert-biased random policy).
+  action rollouts in the default airway (insert-biased random policy),
+  contact through its baked ``ContactField``.
 * ``grad_fd_rel_err``: jax.jacrev of the tip position with respect to the
   six actuation values and the two Young's moduli, against central finite
   differences, in float64, in free space and leaning on a tube wall.
@@ -164,7 +165,10 @@ def random_actions(key, shape, p_insert=0.4):
 
 
 def rollouts(batch=32, steps=100, seed=0):
+    from jaxbroncho.physics.wall import contact_field
+
     grid, entry, entry_dir, name = default_airway()
+    grid = contact_field(grid)  # the wall as the bench and the env step it
     model = make_model(RobotConfig())
     s0 = init_state(model, grid, entry, entry_dir)
     states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)

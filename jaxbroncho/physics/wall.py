@@ -9,6 +9,15 @@ depth and the first moment the normal, both continuous in the query point
 (central differences of a continuous field), both O(h^2) accurate. Only the
 public SDF interface is used, so any grid layout the airways layer bakes works.
 
+That costs four full lookups per sample. ``ContactField`` is the fast
+alternative, baked once per airway by ``contact_field`` from the same public
+lookup: a single-level brick grid at twice the SDF's fine spacing that stores,
+at every lattice point, the distance and its gradient (central differences).
+One read of a cell's eight corners gives the trilinear distance and the
+trilinear interpolant of the gradient, whose derivative is exact: the normal
+is continuous, as with the stencil, for a quarter of the lookups. Only the
+band where a rod sample can touch is stored.
+
 Sign convention as in ``jaxbroncho.airways.sdf``: negative in the lumen.
 """
 
@@ -16,8 +25,116 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from flax import struct
 
-from jaxbroncho.airways.sdf import SDFGrid, grid_distance_and_gradient
+from jaxbroncho.airways.sdf import SDFGrid, grid_distance, grid_distance_and_gradient
+
+_BRICK = 8  # cells per brick edge
+_APRON = _BRICK + 1  # lattice points per brick edge
+_CORNERS = tuple((dx * _APRON + dy) * _APRON + dz
+                 for dx in (0, 1) for dy in (0, 1) for dz in (0, 1))
+_SIGNS = np.asarray([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+
+
+@struct.dataclass
+class ContactField:
+    """The wall as contact reads it: distance and gradient on a brick lattice.
+
+    Attributes:
+      origin: (3,) float, m, world: lattice point (0, 0, 0).
+      inv_spacing: () float, 1/m: inverse lattice spacing h.
+      table: (nx, ny, nz) int32: brick of each brick cell of the box; brick 0
+        is the deep lumen (distance -reach, zero gradient), brick 1 the
+        tissue beyond the SDF's band (its ``far``, zero gradient).
+      data: (nbricks * 9**3, 4) float32: (distance m, gradient (3,)) at each
+        lattice point, C order (brick, i, j, k), with a one-point apron so a
+        cell never straddles bricks.
+    """
+
+    origin: jax.Array
+    inv_spacing: jax.Array
+    table: jax.Array
+    data: jax.Array
+
+
+def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256) -> ContactField:
+    """Bake the ``ContactField`` of an SDF grid (once per airway, not traced).
+
+    The lattice spacing is twice the grid's fine spacing (its coarse brick
+    size, so the brick cells coincide). Gradients are central differences of
+    the lattice distances. Bricks where every point lies deeper than
+    ``reach`` in the lumen, or beyond the grid's band in the tissue, are not
+    stored; the field is exact for rod samples of radius below ``reach``
+    (the sheath's is 2.37 mm).
+
+    Args:
+      grid: the airway SDF.
+      reach: m, the lumen depth below which nothing can touch.
+      chunk: bricks per compiled lookup batch (memory only).
+    """
+    table = np.asarray(grid.table)
+    h = 2.0 * float(grid.spacing)
+    origin = np.asarray(grid.origin, np.float64)
+    band = float(grid.band)
+    ids = np.argwhere(table != -1)
+    ax = np.arange(-1, _APRON + 1)
+    local = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)  # (11**3, 3)
+
+    def lookup(corner):  # (3,) lattice index of a brick's point (0, 0, 0) -> (11, 11, 11)
+        pts = origin + (corner[None, :] + local) * h
+        d = jax.vmap(lambda q: grid_distance(grid, q))(pts.astype(jnp.float32))
+        return d.reshape((_APRON + 2,) * 3)
+
+    corners = jnp.asarray(ids * _BRICK, jnp.float32)
+    pad = (-len(ids)) % chunk
+    corners = jnp.concatenate([corners, jnp.zeros((pad, 3), jnp.float32)])
+    # lax.map runs one compiled lookup kernel per chunk of bricks.
+    d = jax.lax.map(lambda c: jax.vmap(lookup)(c), corners.reshape(-1, chunk, 3))
+    d = np.asarray(d).reshape(-1, _APRON + 2, _APRON + 2, _APRON + 2)[: len(ids)]
+    val = d[:, 1:-1, 1:-1, 1:-1]
+    grad = np.stack([d[:, 2:, 1:-1, 1:-1] - d[:, :-2, 1:-1, 1:-1],
+                     d[:, 1:-1, 2:, 1:-1] - d[:, 1:-1, :-2, 1:-1],
+                     d[:, 1:-1, 1:-1, 2:] - d[:, 1:-1, 1:-1, :-2]], -1) / (2.0 * h)
+    lumen = np.all(val < -reach, axis=(1, 2, 3))
+    tissue = np.all(val >= band, axis=(1, 2, 3))
+    keep = ~lumen & ~tissue
+    out = np.ones(table.shape, np.int32)  # empty SDF bricks read ``far``: tissue
+    out[tuple(ids[lumen].T)] = 0
+    out[tuple(ids[keep].T)] = 2 + np.arange(int(keep.sum()), dtype=np.int32)
+    const = np.zeros((2, _APRON, _APRON, _APRON, 4), np.float32)
+    const[0, ..., 0] = -reach
+    const[1, ..., 0] = float(grid.far)
+    stored = np.concatenate([val[keep][..., None], grad[keep]], -1).astype(np.float32)
+    data = np.concatenate([const, stored]).reshape(-1, 4)
+    return ContactField(origin=jnp.asarray(origin, jnp.float32),
+                        inv_spacing=jnp.asarray(1.0 / h, jnp.float32),
+                        table=jnp.asarray(out), data=jnp.asarray(data))
+
+
+def field_depth_and_normal(field: ContactField, p: jax.Array):
+    """``wall_depth_and_normal`` from one read of a ``ContactField`` at p (3,).
+
+    Returns d () m (trilinear distance), n (3,) (trilinear gradient field),
+    dn (3, 3) 1/m and dd (3,), both exact derivatives of the interpolants.
+    """
+    dt = p.dtype
+    hi = jnp.asarray([s * _BRICK for s in field.table.shape], dt) - 1e-3
+    u = jnp.clip((p - field.origin.astype(dt)) * field.inv_spacing.astype(dt), 0.0, hi)
+    iu = jnp.floor(u).astype(jnp.int32)
+    f = u - iu
+    c = iu // _BRICK
+    i = iu - c * _BRICK
+    bid = field.table[c[0], c[1], c[2]]
+    base = bid * _APRON**3 + (i[0] * _APRON + i[1]) * _APRON + i[2]
+    v = field.data[base + jnp.asarray(_CORNERS)].astype(dt)  # (8, 4)
+    s = jnp.asarray(_SIGNS, dt)
+    wa = s * f + (1 - s) * (1 - f)  # (8, 3) per-axis weights
+    w = jnp.prod(wa, axis=1)
+    ds = 2 * s - 1  # d(weight factor)/df
+    dw = jnp.stack([ds[:, 0] * wa[:, 1] * wa[:, 2], wa[:, 0] * ds[:, 1] * wa[:, 2],
+                    wa[:, 0] * wa[:, 1] * ds[:, 2]], axis=1) * field.inv_spacing.astype(dt)
+    return w @ v[:, 0], w @ v[:, 1:], v[:, 1:].T @ dw, dw.T @ v[:, 0]
 
 # Tetrahedral stencil: sum_k v_k v_k^T = 4 I and sum_k v_k = 0, so
 # sum_k v_k d(p + delta v_k) / (4 delta) is the gradient to O(delta^2) and the
@@ -46,16 +163,18 @@ def wall_depth_and_normal(grid: SDFGrid, p: jax.Array):
     return jnp.mean(d), (v.T @ d) / (4.0 * delta), (v.T @ g) / (4.0 * delta), jnp.mean(g, 0)
 
 
-def gaps(grid: SDFGrid, samples: jax.Array, radius: jax.Array):
+def gaps(grid: SDFGrid | ContactField, samples: jax.Array, radius: jax.Array):
     """Penetration, normal and normal derivative at each contact sample.
 
     Args:
+      grid: the airway SDF (four-point stencil) or its ``ContactField`` (one read).
       samples: (M, 3) float, m, world; radius: (M,) float, m.
     Returns:
       phi (M,) m (positive inside the wall), normal (M, 3), dn (M, 3, 3) 1/m
       (d normal / dp), dphi (M, 3) (d phi / dp).
     """
-    d, n, dn, dd = jax.vmap(wall_depth_and_normal, in_axes=(None, 0))(grid, samples)
+    lookup = field_depth_and_normal if isinstance(grid, ContactField) else wall_depth_and_normal
+    d, n, dn, dd = jax.vmap(lookup, in_axes=(None, 0))(grid, samples)
     return d + radius, n, dn, dd
 
 

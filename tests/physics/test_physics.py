@@ -185,3 +185,52 @@ def test_actuators_stall_at_the_force_limit(tube):
     # The bend reached stays below the command of 6 x 0.2 rad.
     assert float(s.actuation.sheath_bend[0]) < 6 * cfg.step_bend - 1e-3
     assert float(s.penetration) < 0.5e-3
+
+
+def test_contact_field_matches_the_stencil(tube):
+    """One read of the baked field gives the stencil's depth and normal, with exact derivatives."""
+    from jaxbroncho.physics.wall import contact_field, field_depth_and_normal, wall_depth_and_normal
+
+    field = contact_field(tube)
+    rng = np.random.default_rng(0)
+    r = rng.uniform(2.5e-3, 5.5e-3, 200)
+    a = rng.uniform(0, 2 * np.pi, 200)
+    p = jnp.asarray(np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-0.1, -0.02, 200)], 1),
+                    jnp.float32)
+    d0, n0, _, _ = jax.jit(jax.vmap(lambda q: wall_depth_and_normal(tube, q)))(p)
+    d1, n1, dn1, dd1 = jax.jit(jax.vmap(lambda q: field_depth_and_normal(field, q)))(p)
+    # Against the exact cylinder (the field's lattice is 1 mm here) and the stencil.
+    radial = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
+    np.testing.assert_allclose(np.asarray(d1), r - 5e-3, atol=5e-5)
+    np.testing.assert_allclose(np.asarray(n1), radial, atol=0.05)
+    np.testing.assert_allclose(np.asarray(d1), np.asarray(d0), atol=5e-5)
+    jn = jax.jit(jax.vmap(jax.jacfwd(lambda q: field_depth_and_normal(field, q)[1])))(p)
+    jd = jax.jit(jax.vmap(jax.grad(lambda q: field_depth_and_normal(field, q)[0])))(p)
+    np.testing.assert_allclose(np.asarray(dn1), np.asarray(jn), atol=1e-3)
+    np.testing.assert_allclose(np.asarray(dd1), np.asarray(jd), atol=1e-4)
+
+
+def test_contact_through_the_field(tube):
+    """Stepping against the baked field: jit, vmap and grad, as against the grid."""
+    from jaxbroncho.physics import contact_field
+
+    field = contact_field(tube)
+    model = make_model(TINY)
+    s0 = jax.jit(init_state)(model, field, ENTRY, DOWN)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (2,) + x.shape), s0)
+    f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
+    for a in [0] * 15 + [2] * 6:
+        batch = f(model, field, batch, jnp.asarray([a, 0]), ENTRY, DOWN)
+    assert bool(jnp.all(batch.converged)) and float(jnp.max(batch.contact_force[0])) > 0.0
+    assert float(jnp.max(batch.penetration)) < 0.5e-3
+    s = jax.tree_util.tree_map(lambda x: x[0], batch)
+
+    def tip_x(bend):
+        act = s.actuation.replace(sheath_bend=jnp.asarray([bend, 0.0]))
+        return solve(model, field, s.replace(actuation=act), ENTRY, DOWN).nodes[-1, 0]
+
+    b = s.actuation.sheath_bend[0]
+    g = jax.jit(jax.grad(tip_x))(b)
+    h = 1e-3
+    fd = (jax.jit(tip_x)(b + h) - jax.jit(tip_x)(b - h)) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=2e-2, abs=1e-4)
