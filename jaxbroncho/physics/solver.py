@@ -233,7 +233,17 @@ class _Problem:
         ``restart_lay`` instead: it takes the first trial's evaluation, since
         under vmap every evaluation is paid for anyway.
         """
-        trials = [theta + a * d for a in _ALPHAS]
+        # The last trial is the step to just past the first wall contact the
+        # linearised step would make (a free sample's stiffness is not in
+        # the Jacobian, so a full step drives it through the wall); without
+        # one it is the shortest of _ALPHAS.
+        rise = _predicted_gap(ev.kin, ev.phi, ev.dphi, d) - ev.phi
+        hits = (ev.phi <= 0.0) & (ev.phi + rise > 0.0)
+        onset = jnp.min(jnp.where(hits, -ev.phi / jnp.where(hits, rise, 1.0), 1.0))
+        a_last = jnp.where(jnp.any(hits), jnp.clip(1.1 * onset, 0.01, 1.0), _ALPHAS[-1])
+        alphas = jnp.asarray(_ALPHAS[:-1], theta.dtype)
+        alphas = jnp.concatenate([alphas, a_last[None].astype(theta.dtype)])
+        trials = [theta + alphas[i] * d for i in range(len(_ALPHAS))]
         first = jnp.where(do_restart, restart, trials[0])
         evals = ([self.eval(first, _select(do_restart, restart_lay, lay))]
                  + [self.eval(t, lay) for t in trials[1:]])
@@ -248,10 +258,10 @@ class _Problem:
         rv = ev.r.reshape(-1)
         e0 = self.energy(theta, lay, ev)
         slope = jnp.sum(rv * d.reshape(-1))
-        alphas = jnp.asarray(_ALPHAS, theta.dtype)
         armijo = (energies <= e0 + 1e-4 * alphas * slope) & (slope < 0)
         by_merit = jnp.argmin(merits)
-        pick = jnp.where(jnp.any(armijo), jnp.argmax(armijo), by_merit)
+        longest = jnp.argmax(jnp.where(armijo, alphas, -1.0))
+        pick = jnp.where(jnp.any(armijo), longest, by_merit)
         accept = jnp.any(armijo) | (merits[by_merit] < jnp.sum(rv * rv))
         new_theta, new_ev = trials[-1], evals[-1]
         for i in range(len(_ALPHAS) - 2, -1, -1):
