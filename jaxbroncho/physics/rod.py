@@ -180,29 +180,3 @@ def forward(theta: jax.Array, h: jax.Array, entry: jax.Array, base: jax.Array) -
     samples = jnp.stack([mid, nodes[1:]], axis=1).reshape(-1, 3)
     return Kinematics(nodes=nodes, frames=frames, axes=axes, samples=samples)
 
-
-def remap(theta: jax.Array, rest_old: jax.Array, arc_old: jax.Array, lay: Layout) -> jax.Array:
-    """Warm start on a new layout: carry the elastic curvature by arc length.
-
-    The elastic part (theta - rest) of the old solution is read as a curvature
-    per unit length at the old joints and resampled at the new joints (held
-    constant past the old tip); the new rest angles are then added, so a bend
-    action on a free rod is solved exactly by the warm start.
-
-    Args:
-      theta, rest_old: (N, 2) rad on the old layout.
-      arc_old: (N+1,) m: node arc lengths of the old layout.
-      lay: the new layout.
-    Returns:
-      (N, 2) rad on the new layout.
-    """
-
-    def voronoi(arc):
-        h = arc[1:] - arc[:-1]
-        return jnp.concatenate([0.5 * h[:1], 0.5 * (h[:-1] + h[1:])])
-
-    kappa = (theta - rest_old) / voronoi(arc_old)[:, None]
-    s_old, s_new = arc_old[:-1], lay.arc[:-1]
-    l_new = voronoi(lay.arc)
-    k_new = jnp.stack([jnp.interp(s_new, s_old, kappa[:, i]) for i in range(2)], axis=1)
-    return lay.rest + k_new * l_new[:, None]

@@ -344,7 +344,7 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
 
     def guess(k, lay):
         # Fraction 0 is the previous layout: start exactly at the previous
-        # shape (remapping it would add rounding that can exceed tol).
+        # shape (moving it would add rounding that can exceed tol).
         return jnp.where(fracs[k] == 0.0, state.theta, state.theta + fracs[k] * v_pred)
 
     # Predict the part of the command at which the largest contact force
