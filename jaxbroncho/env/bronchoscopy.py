@@ -97,6 +97,9 @@ class BronchoEnv(Env):
         )
         self.tasks: TaskTable = task_table(self.airway, target_branches(self.airway, config))
         self.grid = self.airway.grid
+        # The physics' own baked wall field (distance and gradient, one read
+        # per contact sample; a few seconds to build).
+        self.contact = physics.contact_field(self.grid)
         # The renderer's own compact copy of the SDF (cache-friendly, float16).
         self.field = render_grid_from_sdf(self.grid, layout="cells")
         self.entry = self.airway.entry
@@ -126,7 +129,7 @@ class BronchoEnv(Env):
         j = self.config.stiffness_jitter
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
         model = self.robot_model(stiffness)
-        robot = physics.init_state(model, self.grid, self.entry, self.entry_dir)
+        robot = physics.init_state(model, self.contact, self.entry, self.entry_dir)
         frame = self._frame(model, robot)
         zero = jnp.zeros(())
         es = EnvState(
@@ -166,7 +169,7 @@ class BronchoEnv(Env):
             action = self.apply_prior(es, action)
         tip_before = physics.tip_pose(model, es.robot)[0]
         robot = physics.apply_action(model, es.robot, action)
-        robot = physics.solve(model, self.grid, robot, self.entry, self.entry_dir)
+        robot = physics.solve(model, self.contact, robot, self.entry, self.entry_dir)
         tip, _ = physics.tip_pose(model, robot)
         frame = self._frame(model, robot)
 
