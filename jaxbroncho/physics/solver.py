@@ -19,11 +19,11 @@ potential energy (Armijo), else the one that lowers |r|^2 most; iterations
 stop when max |r| < tol + rtol * L sum|W|.
 
 ``stall_search`` wraps Newton in a continuation on the actuation that models
-force-limited actuators: a linear prediction at the previous shape picks the
-largest of 1, 1/2, 1/4 or none of the commanded change that keeps the wall
-below ``force_limit`` and gives the warm start; a part whose converged shape
-still loads the wall beyond the limit is cut back to the next one, so the wall is never loaded
-beyond the limit and deep penetrations cannot build up. The evaluation of
+force-limited actuators: the commanded change is solved from a warm start
+linearised at the previous shape, and a part whose converged shape loads
+the wall beyond ``force_limit`` is cut back to 1/2, 1/4 or none of it, so
+the wall is never loaded beyond the limit and deep penetrations cannot
+build up. The evaluation of
 the accepted line-search point is the next iteration's, so an iteration
 costs one Jacobian and three residual evaluations.
 
@@ -299,14 +299,13 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     robot that is blocked by the wall stalls instead of loading it without
     bound. Modelled as continuation with backtracking on the actuation over
     the fractions ``_FRACTIONS`` (1, 1/2, 1/4, 0) of the move from
-    ``state.solved_actuation`` to ``state.actuation``. The move is first
-    linearised at the previous shape (``_predicted_gap``); where that
-    prediction reaches max(``model.force_limit``, the force the robot
-    already holds) the search starts at the largest fraction below it, and
-    the linear solution is the warm start (better than carrying the old
-    curvature over, because it already leans on the wall). A fraction is
-    replaced by the next smaller one when its converged shape still loads
-    the wall beyond the limit, or when its iterate still exceeds
+    ``state.solved_actuation`` to ``state.actuation``, starting with all of
+    it. The move is first linearised at the previous shape
+    (``_predicted_gap``) and the linear solution is the warm start (better
+    than carrying the old curvature over, because it already leans on the
+    wall). A fraction is replaced by the next smaller one when its
+    converged shape loads the wall beyond max(``model.force_limit``, the
+    force the robot already holds), or when its iterate still exceeds
     ``_EARLY_OVER`` x the limit after ``model.trial_iters`` iterations; a
     fraction that only converges slowly is kept (no stall). Fraction 0 is the
     previous layout and is always accepted once converged.
@@ -346,13 +345,14 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
         # shape (moving it would add rounding that can exceed tol).
         return jnp.where(fracs[k] == 0.0, state.theta, state.theta + fracs[k] * v_pred)
 
-    # Predict the part of the command at which the largest contact force
-    # reaches the limit, linearised at the previous shape: along the move
-    # (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt, and
+    # Warm start from the move linearised at the previous shape: along the
+    # move (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt and
     # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``_predicted_gap``).
-    # Pass 1 uses the contacts of the previous shape; a sample it sees
-    # closing its gap is free until then (at t_c) and held by the wall's
-    # stiffness after it, at the rate of pass 2, which counts it as touching.
+    # Pass 1 uses the contacts of the previous shape; pass 2 also counts as
+    # touching the samples pass 1 sees closing their gap. (Starting the
+    # search at the fraction this predicts to reach the force limit was too
+    # pessimistic: the rod slides along the wall, which the linearisation
+    # misses, and 35-40% of explorer commands stalled at 0.1-0.2 N.)
     lay_prev = lay_of(last)
 
     def at(t):
@@ -371,13 +371,8 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     touching = ev_p.phi > 0.0
     _, rise1 = rate(touching)
     closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
-    v_pred, rise2 = rate(touching | closes)
-    t_close = jnp.where(closes, -ev_p.phi / jnp.where(closes, rise1, 1.0), 0.0)
-    reach = limit / kc - jnp.maximum(ev_p.phi, 0.0)
-    grows = (touching | closes) & (rise2 > 0)
-    t_m = jnp.where(grows, t_close + reach / jnp.where(grows, rise2, 1.0), 1.0)
-    t_m = jnp.where(jnp.isfinite(t_m), t_m, 1.0)
-    k_start = jnp.sum(fracs > jnp.clip(jnp.min(t_m), 0.0, 1.0)).astype(jnp.int32)
+    v_pred, _ = rate(touching | closes)
+    k_start = jnp.int32(0)
 
     def cond(c):
         _, _, _, _, total, _, done = c
