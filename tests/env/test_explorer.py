@@ -55,3 +55,17 @@ def test_explorer_inserts_when_aligned_and_bends_otherwise(env):
     assert act in range(2, 6)
     with pytest.raises(ValueError, match="noise"):
         ExplorerConfig(noise=2.0)
+
+
+def test_explorer_retracts_the_tube_that_bears_the_force(env):
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    quiet = ExplorerConfig(noise=0.0)
+    n_sheath = env.model.n_sheath
+    force = jnp.zeros_like(es.robot.contact_force)
+    on_sheath = es.replace(robot=es.robot.replace(contact_force=force.at[n_sheath].set(2.0)))
+    assert int(explorer_action(env, on_sheath, jax.random.PRNGKey(0), quiet)) == 1
+    on_endo = es.replace(robot=es.robot.replace(contact_force=force.at[-1].set(2.0)))
+    assert int(explorer_action(env, on_endo, jax.random.PRNGKey(0), quiet)) == 7
+    # Held back by the wall below the retract threshold, the sheath hands over.
+    held = es.replace(robot=es.robot.replace(contact_force=force.at[n_sheath].set(1.0)))
+    assert int(explorer_action(env, held, jax.random.PRNGKey(0), quiet)) == 6
