@@ -312,10 +312,10 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
 
     All of it shares one ``while_loop`` of at most ``model.max_iters`` Newton
     iterations (under ``vmap`` the batch runs until its slowest robot is
-    done). A solve that has not met the tolerance within that returns its
-    last iterate with ``converged`` False, and the next ``solve`` carries on
-    from it; if that iterate loads the wall beyond the limit, the previous
-    shape is returned instead (fraction 0, a stall).
+    done). A solve that has not met the tolerance within that returns the
+    previous shape (fraction 0, a stall); only if that fraction itself did
+    not converge is the last iterate returned, with ``converged`` False, and
+    the next ``solve`` carries on from it.
 
     Returns:
       frac: () float in [0, 1], the accepted fraction (piecewise constant in
@@ -413,11 +413,13 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     init = (theta0, ev0, k_start, jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
             conv0 & ((fmax0 <= limit) | (k_start == last)))
     theta, ev, k, _, total, _, _ = jax.lax.while_loop(cond, body, init)
-    conv, res, fmax = prob.converged(lay_of(k), ev)
-    # Out of budget on an iterate that loads the wall beyond the limit: keep
-    # the previous shape instead (a stall), so an unconverged iterate deep in
-    # the wall is never what the next step starts from.
-    back = ~conv & (fmax > limit) & (k != last)
+    conv, res, _ = prob.converged(lay_of(k), ev)
+    # Out of budget before the tolerance: keep the previous shape instead (a
+    # stall), so an unconverged iterate (possibly deep in the wall) is never
+    # what the next step starts from. (Carrying such iterates over left 0.6%
+    # of random-action steps unconverged, and 10 of 80 UL5 explorer trials on
+    # the 3 N force exit.)
+    back = ~conv & (k != last)
     k = jnp.where(back, last, k)
     theta = jnp.where(back, state.theta, theta)
     conv = jnp.where(back, state.converged, conv)

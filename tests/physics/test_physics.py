@@ -188,25 +188,24 @@ def test_actuators_stall_at_the_force_limit(tube):
 
 
 def test_a_slow_solve_is_no_stall(tube):
-    """Running out of Newton iterations under the force limit keeps the move.
+    """A command Newton needs many iterations for is not cut back.
 
-    With a budget of two iterations, a command into the tube's wall is not
-    cut back (nothing loads the wall beyond the limit): the state keeps the
-    commanded actuation, unconverged, and the next solves finish it.
+    With ``trial_iters=1`` the old search cut back every command not solved
+    in one iteration; bending the sheath into the tube's wall needs several,
+    and stays whole as long as the converged force is under the limit.
     """
-    cfg = RobotConfig(n_sheath=8, n_endo=4, max_iters=2, trial_iters=1, force_limit=50.0)
+    cfg = RobotConfig(n_sheath=8, n_endo=4, trial_iters=1, force_limit=50.0)
     model = make_model(cfg)
     s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
     f = jax.jit(step)
     for a in [0] * 15:
         s = f(model, tube, s, a, ENTRY, DOWN)
-    s = f(model, tube, s, 2, ENTRY, DOWN)  # bend the sheath towards the wall
-    assert not bool(s.stalled)
-    assert float(s.actuation.sheath_bend[0]) == pytest.approx(cfg.step_bend, rel=1e-5)
-    done = jax.jit(solve)
-    for _ in range(30):
-        s = done(model, tube, s, ENTRY, DOWN)
-    assert bool(s.converged) and not bool(s.stalled)
+    for _ in range(4):  # bend the sheath towards the wall
+        s = f(model, tube, s, 2, ENTRY, DOWN)
+        assert bool(s.converged) and not bool(s.stalled)
+    assert int(s.iterations) > 1
+    assert float(s.actuation.sheath_bend[0]) == pytest.approx(4 * cfg.step_bend, rel=1e-5)
+    assert float(contact_force_max(s)) > 0.0
 
 
 def test_contact_field_matches_the_stencil(tube):
