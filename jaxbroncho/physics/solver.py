@@ -341,7 +341,7 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     def lay_of(k):
         return rod.layout(model, _lerp(prev, cmd, fracs[k]))
 
-    def guess(k, lay):
+    def guess(k):
         # Fraction 0 is the previous layout: start exactly at the previous
         # shape (moving it would add rounding that can exceed tol).
         return jnp.where(fracs[k] == 0.0, state.theta, state.theta + fracs[k] * v_pred)
@@ -373,7 +373,6 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     _, rise1 = rate(touching)
     closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
     v_pred, _ = rate(touching | closes)
-    k_start = jnp.int32(0)
 
     def cond(c):
         _, _, _, _, total, _, done = c
@@ -395,7 +394,7 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
         reject = ~accept & (k < last) & over
         k_next = jnp.where(reject, k + 1, k)
         lay_next = lay_of(k_next)
-        g = guess(k_next, lay_next)
+        g = guess(k_next)
         stepped, ev_s, mu_next = prob.line_search(theta, lay, ev, d, mu, g, lay_next, reject)
         theta_next = jnp.where(accept, theta, stepped)
         ev_next = _select(accept, ev, ev_s)
@@ -406,12 +405,12 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
         return (theta_next, ev_next, k_new, jnp.where(reject, 0, it + 1),
                 total + (~accept).astype(jnp.int32), mu_next, done)
 
-    lay0 = lay_of(k_start)
-    theta0 = guess(k_start, lay0)
+    lay0 = lay_of(0)  # the whole command first
+    theta0 = guess(0)
     ev0 = prob.eval(theta0, lay0)
     conv0, _, fmax0 = prob.converged(lay0, ev0)
-    init = (theta0, ev0, k_start, jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
-            conv0 & ((fmax0 <= limit) | (k_start == last)))
+    init = (theta0, ev0, jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
+            conv0 & (fmax0 <= limit))
     theta, ev, k, _, total, _, _ = jax.lax.while_loop(cond, body, init)
     conv, res, _ = prob.converged(lay_of(k), ev)
     # Out of budget before the tolerance: keep the previous shape instead (a
