@@ -1,7 +1,19 @@
-"""A scripted explorer that steers with privileged information: the reference path.
+"""Scripted explorers that steer with privileged information: the reference path.
 
 Used for the Stage I data collection and as evidence that the tasks can be
-solved in this simulator. Each step it looks a few branch radii ahead along
+solved in this simulator. Two of them:
+
+* ``lookahead_action`` (``--policy explorer``): each step it simulates the
+  candidate actions of the active tube (the six of the tube the heuristic
+  below would drive, plus inserting the other tube) with the physics, and
+  takes the one whose outcome scores best: progress of the tip along the
+  reference path, minus its misalignment with the path ahead, contact force
+  beyond a soft level, distance off the path and a stall. Seven solves per
+  step; it finds the bend that lets a tight tube slide on, which the
+  heuristic cannot see (in a 5th-generation branch an endoscope bent 0.2 rad
+  too far stalls at the wall, one bent less slides 10 mm further).
+* ``explorer_action`` (``--policy heuristic``): geometry only, one solve per
+  step (the environment's). Each step it looks a few branch radii ahead along
 the reference centerline (projected onto the current and next branch only),
 bends the active tube towards that point when the tip points away from it,
 inserts when one step keeps the tip within the tube's clearance, and backs
@@ -60,6 +72,18 @@ class ExplorerConfig:
       moves advance the sheath (with the endoscope) instead [-].
     sheath_clearance: the sheath follows the endoscope only while the path
       branch at its tip is wider than its radius by this much [m].
+    follow_force: ... and while its largest contact force is below this [N].
+
+    The look-ahead explorer scores each simulated outcome as
+    ``progress / step - w_align * misalignment - w_force * max(f - force_soft, 0)
+    - w_off * max(off - clearance, 0) / clearance - w_stall * stalled``
+    (progress of the tip's projection on the path [m], misalignment with the
+    aim point [rad], largest contact force f [N], distance off the path [m]),
+    plus ``follow_bonus`` for advancing the sheath over the endoscope where it
+    has room and minus ``switch_cost`` for driving the other tube otherwise,
+    and picks the best with Gumbel noise of scale ``temperature``:
+    w_align [1/rad], w_force [1/N], force_soft [N], w_off, w_stall,
+    follow_bonus, switch_cost, temperature [-].
     """
 
     lookahead: float = 20e-3
@@ -75,6 +99,15 @@ class ExplorerConfig:
     handover_force: float = 0.5
     follow: float = 0.5
     sheath_clearance: float = 0.5e-3
+    follow_force: float = 0.75
+    w_align: float = 1.0
+    w_force: float = 2.0
+    force_soft: float = 1.0
+    w_off: float = 1.0
+    w_stall: float = 0.5
+    follow_bonus: float = 0.2
+    switch_cost: float = 0.5
+    temperature: float = 0.1
 
     def __post_init__(self):
         for name, lo, hi in (
@@ -91,15 +124,26 @@ class ExplorerConfig:
             ("handover_force", 0.0, 1e3),
             ("follow", 0.0, 1.0),
             ("sheath_clearance", 0.0, 0.05),
+            ("follow_force", 0.0, 1e3),
+            ("w_align", 0.0, 1e3),
+            ("w_force", 0.0, 1e3),
+            ("force_soft", 0.0, 1e3),
+            ("w_off", 0.0, 1e3),
+            ("w_stall", 0.0, 1e3),
+            ("follow_bonus", 0.0, 1e3),
+            ("switch_cost", 0.0, 1e3),
+            ("temperature", 0.0, 1e3),
         ):
             v = getattr(self, name)
             if not lo <= v <= hi:
                 raise ValueError(f"ExplorerConfig.{name} = {v!r} out of range [{lo}, {hi}]")
 
 
-def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:
-    """The point ``ahead`` metres along the path past the tip's projection (3,).
+def _project(lines: jax.Array, num: jax.Array, tip: jax.Array, k=None):
+    """The path as one polyline and the tip's projection on it.
 
+    Returns (pts (K P, 3) m, s (K P,) m arc length of each point, s_tip () m
+    arc length of the projection, off () m distance of the tip from it).
     ``k`` (the current branch), if given, restricts the projection to branches
     k and k + 1, so a path that doubles back near itself is not short-cut.
     """
@@ -116,8 +160,40 @@ def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -
         branch = jnp.arange(nk * p - 1) // p
         d2 = jnp.where((branch >= k) & (branch <= k + 1), d2, jnp.inf)
     j = jnp.argmin(d2)
-    s_aim = jnp.minimum(s[j] + t[j] * seg[j] + ahead, s[-1])
+    return pts, s, s[j] + t[j] * seg[j], jnp.sqrt(d2[j] + 1e-18)
+
+
+def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:
+    """The point ``ahead`` metres along the path past the tip's projection (3,).
+
+    ``k`` (the current branch), if given, restricts the projection to branches
+    k and k + 1, so a path that doubles back near itself is not short-cut.
+    """
+    pts, s, s_tip, _ = _project(lines, num, tip, k)
+    s_aim = jnp.minimum(s_tip + ahead, s[-1])
     return jnp.stack([jnp.interp(s_aim, s, pts[:, i]) for i in range(3)])
+
+
+def _misalignment(env: BronchoEnv, model, robot, lines, num, radius, k, cfg) -> jax.Array:
+    """() rad: angle between the tip's direction and the aim point."""
+    tip, rot = physics.tip_pose(model, robot)
+    ahead = jnp.clip(cfg.lookahead_radii * radius[k], cfg.lookahead_min, cfg.lookahead)
+    u = aim_point(lines, num, tip, ahead, k) - tip
+    u = u / jnp.sqrt(jnp.sum(u * u) + 1e-18)
+    return jnp.arccos(jnp.clip(u @ rot[:, 2], -1.0, 1.0))
+
+
+def _endoscope_leads(env: BronchoEnv, es: EnvState, cfg: ExplorerConfig) -> jax.Array:
+    """() bool: the endoscope is the active tube (the prior, or the sheath jammed)."""
+    endo_out = es.robot.actuation.extension > env.robot_config.extension_init + cfg.handover
+    return (es.k >= PRIOR_GENERATION) | endo_out
+
+
+def _sheath_branch(model, es: EnvState, lines, num) -> jax.Array:
+    """() int: the path branch at the sheath tip, the deepest nearest up to the tip's."""
+    d = branch_distances(es.robot.nodes[model.n_sheath], lines, num)
+    d = jnp.where(jnp.arange(d.shape[0]) <= es.k, d, jnp.inf)
+    return d.shape[0] - 1 - jnp.argmin(d[::-1])
 
 
 def explorer_action(
@@ -136,8 +212,7 @@ def explorer_action(
     err = jnp.arctan2(jnp.sqrt(ex * ex + ey * ey), ez)
     # The sheath leads to generation 3 (the convenience prior), unless it has
     # jammed: once the endoscope has been pushed out past the sheath, it leads.
-    endo_out = es.robot.actuation.extension > env.robot_config.extension_init + cfg.handover
-    endo = (es.k >= PRIOR_GENERATION) | endo_out
+    endo = _endoscope_leads(env, es, cfg)
     tube = jnp.where(endo, SHEATH_ACTIONS, 0)
     # A bend in xOz turns the tip towards its +-x axis, in yOz towards +-y:
     # correct the larger component of the error.
@@ -164,12 +239,9 @@ def explorer_action(
     # sheath's elements).
     force = es.robot.contact_force
     sheath_force = jnp.max(force[: 2 * model.n_sheath])
-    # The sheath tip's branch: the deepest nearest one up to the tip's.
-    d_sheath = branch_distances(es.robot.nodes[model.n_sheath], lines, num)
-    d_sheath = jnp.where(jnp.arange(d_sheath.shape[0]) <= es.k, d_sheath, jnp.inf)
-    k_sheath = d_sheath.shape[0] - 1 - jnp.argmin(d_sheath[::-1])
+    k_sheath = _sheath_branch(model, es, lines, num)
     roomy = (radius[k_sheath] > model.r_sheath + cfg.sheath_clearance) & (
-        sheath_force < 0.5 * cfg.back_force
+        sheath_force < cfg.follow_force
     )
     far_out = es.robot.actuation.extension > cfg.follow * env.robot_config.extension_max
     action = jnp.where(endo & far_out & roomy & (move == INSERT), INSERT, action)
@@ -191,6 +263,70 @@ def explorer_action(
     action = jnp.where(es.robot.stalled & ~pushed, recovery, action)
     explore = jax.random.uniform(k_noise) < cfg.noise
     return jnp.where(explore, random_action, action).astype(jnp.int32)
+
+
+def lookahead_scores(
+    env: BronchoEnv, es: EnvState, cfg: ExplorerConfig = ExplorerConfig()
+) -> tuple[jax.Array, jax.Array]:
+    """The look-ahead explorer's candidates (7,) int32 and their scores (7,).
+
+    The candidates are the six actions of the active tube and inserting the
+    other one, which hands over to the endoscope before generation 3 and lets
+    the sheath follow after; each is simulated (``physics.solve``) and scored
+    as ``ExplorerConfig`` describes.
+    """
+    model = env.robot_model(es.stiffness)
+    t = env.tasks
+    lines, num, radius = t.lines[es.task], t.num[es.task], t.radius[es.task]
+    endo = _endoscope_leads(env, es, cfg)
+    tube = jnp.where(endo, SHEATH_ACTIONS, 0)
+    other = jnp.where(endo, INSERT, SHEATH_ACTIONS + INSERT)
+    candidates = jnp.concatenate([tube + jnp.arange(SHEATH_ACTIONS), other[None]])
+    # The sheath follows where its tip's branch has room for it.
+    k_sheath = _sheath_branch(model, es, lines, num)
+    roomy = radius[k_sheath] > model.r_sheath + cfg.sheath_clearance
+    other_bonus = jnp.where(endo & roomy, cfg.follow_bonus, -cfg.switch_cost)
+    bonus = jnp.concatenate([jnp.zeros(SHEATH_ACTIONS), other_bonus[None]])
+    tip0, _ = physics.tip_pose(model, es.robot)
+    _, _, s0, _ = _project(lines, num, tip0, es.k)
+    r_tube = jnp.where(endo, model.r_endo, model.r_sheath)
+
+    def score(action):
+        robot = physics.solve(model, env.contact, physics.apply_action(model, es.robot, action),
+                              env.entry, env.entry_dir)
+        tip, _ = physics.tip_pose(model, robot)
+        k, _ = locate(tip, lines, num, es.k)
+        _, _, s1, off = _project(lines, num, tip, es.k)
+        clearance = jnp.maximum(radius[k] - r_tube, 1e-4)
+        force = jnp.max(robot.contact_force)
+        return (
+            (s1 - s0) / model.step_translation
+            - cfg.w_align * _misalignment(env, model, robot, lines, num, radius, k, cfg)
+            - cfg.w_force * jnp.maximum(force - cfg.force_soft, 0.0)
+            - cfg.w_off * jnp.maximum(off - clearance, 0.0) / clearance
+            - cfg.w_stall * robot.stalled
+        )
+
+    return candidates, jax.vmap(score)(candidates) + bonus
+
+
+def lookahead_action(
+    env: BronchoEnv, es: EnvState, key: jax.Array, cfg: ExplorerConfig = ExplorerConfig()
+) -> jax.Array:
+    """The look-ahead explorer's action for one environment state; () int32.
+
+    The best scored candidate (``lookahead_scores``) under Gumbel noise of
+    scale ``cfg.temperature``; with probability ``cfg.noise`` a random action
+    of the active tube instead.
+    """
+    candidates, scores = lookahead_scores(env, es, cfg)
+    tube = candidates[0]
+    k_gumbel, k_noise, k_act = jax.random.split(key, 3)
+    noisy = scores + cfg.temperature * jax.random.gumbel(k_gumbel, scores.shape)
+    pick = candidates[jnp.argmax(noisy)]
+    random_move = tube + jax.random.randint(k_act, (), 0, SHEATH_ACTIONS)
+    explore = jax.random.uniform(k_noise) < cfg.noise
+    return jnp.where(explore, random_move, pick).astype(jnp.int32)
 
 
 def random_action(env: BronchoEnv, es: EnvState, key: jax.Array) -> jax.Array:

@@ -21,14 +21,21 @@ import numpy as np
 from jaxbroncho import physics
 from jaxbroncho.env.bronchoscopy import BronchoEnv
 from jaxbroncho.env.config import EXIT_NAMES, EnvConfig
-from jaxbroncho.env.explorer import ExplorerConfig, explorer_action, random_action
+from jaxbroncho.env.explorer import (
+    ExplorerConfig,
+    explorer_action,
+    lookahead_action,
+    random_action,
+)
 
-POLICIES = ("explorer", "random")
+POLICIES = ("explorer", "heuristic", "random")
 
 
 def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerConfig()):
     """(EnvState, key) -> action for one environment."""
     if name == "explorer":
+        return lambda es, key: lookahead_action(env, es, key, explorer)
+    if name == "heuristic":
         return lambda es, key: explorer_action(env, es, key, explorer)
     if name == "random":
         return lambda es, key: random_action(env, es, key)

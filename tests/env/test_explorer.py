@@ -12,6 +12,7 @@ from jaxbroncho.env.explorer import (
     ExplorerConfig,
     aim_point,
     explorer_action,
+    lookahead_action,
 )
 
 
@@ -69,3 +70,49 @@ def test_explorer_retracts_the_tube_that_bears_the_force(env):
     # Held back by the wall below the retract threshold, the sheath hands over.
     held = es.replace(robot=es.robot.replace(contact_force=force.at[n_sheath].set(1.0)))
     assert int(explorer_action(env, held, jax.random.PRNGKey(0), quiet)) == 6
+
+
+def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env):
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    quiet = ExplorerConfig(noise=0.0, temperature=0.0)
+    act = jax.jit(lambda e, k: lookahead_action(env, e, k, quiet))
+    assert int(act(es, jax.random.PRNGKey(0))) == 0  # insert the sheath
+    # A path that runs sideways from the entry: no insertion makes progress
+    # along it, and a bend of the sheath towards +x lowers the misalignment.
+    t = env.tasks
+    _, nk, npts, _ = t.lines.shape
+    along = jnp.linspace(0.0, 0.1, nk * npts).reshape(1, nk, npts, 1)
+    bent = t.lines[:, :1, :1] + along * jnp.array([1.0, 0.0, 0.0])
+    env2 = type(env).__new__(type(env))
+    env2.__dict__.update(env.__dict__, tasks=t.replace(lines=bent))
+    assert int(lookahead_action(env2, es, jax.random.PRNGKey(0), quiet)) == BENDX_POS
+    with pytest.raises(ValueError, match="temperature"):
+        ExplorerConfig(temperature=-1.0)
+
+
+def test_lookahead_weighs_the_simulated_contact_force(env):
+    # Push the sheath straight down until the wall holds it, then let the
+    # force term dominate: the pick is the candidate whose simulated outcome
+    # loads the wall least, and it unloads the wall.
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    model = env.model
+
+    @jax.jit
+    def solve(r, a):
+        r = physics.apply_action(model, r, a)
+        return physics.solve(model, env.contact, r, env.entry, env.entry_dir)
+
+    robot = es.robot
+    for _ in range(60):
+        robot = solve(robot, 0)
+        if float(jnp.max(robot.contact_force)) > 0.3:
+            break
+    f_now = float(jnp.max(robot.contact_force))
+    assert f_now > 0.3
+    es = es.replace(robot=robot)
+    cfg = ExplorerConfig(noise=0.0, temperature=0.0, w_align=0.0, w_off=0.0, w_stall=0.0,
+                         force_soft=0.0, w_force=100.0, follow_bonus=0.0, switch_cost=0.0)
+    pick = int(lookahead_action(env, es, jax.random.PRNGKey(0), cfg))
+    forces = {a: float(jnp.max(solve(robot, a).contact_force)) for a in (0, 1, 2, 3, 4, 5, 6)}
+    assert forces[pick] <= min(forces.values()) + 1e-3
+    assert forces[pick] < f_now
