@@ -5,10 +5,10 @@ solved in this simulator. Two of them:
 
 * ``lookahead_action`` (``--policy explorer``): each step it simulates the
   candidate actions of the active tube (the six of the tube the heuristic
-  below would drive, plus inserting the other tube) with the physics, and
+  below would drive, plus inserting and retracting the other tube) with the physics, and
   takes the one whose outcome scores best: progress of the tip along the
   reference path, minus its misalignment with the path ahead, contact force
-  beyond a soft level, distance off the path and a stall. Seven solves per
+  beyond a soft level, distance off the path and a stall. Eight solves per
   step; it finds the bend that lets a tight tube slide on, which the
   heuristic cannot see (in a 5th-generation branch an endoscope bent 0.2 rad
   too far stalls at the wall, one bent less slides 10 mm further).
@@ -268,25 +268,32 @@ def explorer_action(
 def lookahead_scores(
     env: BronchoEnv, es: EnvState, cfg: ExplorerConfig = ExplorerConfig()
 ) -> tuple[jax.Array, jax.Array]:
-    """The look-ahead explorer's candidates (7,) int32 and their scores (7,).
+    """The look-ahead explorer's candidates (8,) int32 and their scores (8,).
 
-    The candidates are the six actions of the active tube and inserting the
-    other one, which hands over to the endoscope before generation 3 and lets
-    the sheath follow after; each is simulated (``physics.solve``) and scored
-    as ``ExplorerConfig`` describes.
+    The candidates are the six actions of the active tube, inserting the other
+    one (which hands over to the endoscope before generation 3 and lets the
+    sheath follow after) and retracting it; each is simulated
+    (``physics.solve``) and scored as ``ExplorerConfig`` describes.
     """
     model = env.robot_model(es.stiffness)
     t = env.tasks
     lines, num, radius = t.lines[es.task], t.num[es.task], t.radius[es.task]
     endo = _endoscope_leads(env, es, cfg)
     tube = jnp.where(endo, SHEATH_ACTIONS, 0)
-    other = jnp.where(endo, INSERT, SHEATH_ACTIONS + INSERT)
-    candidates = jnp.concatenate([tube + jnp.arange(SHEATH_ACTIONS), other[None]])
-    # The sheath follows where its tip's branch has room for it.
+    other = jnp.where(endo, 0, SHEATH_ACTIONS)
+    candidates = jnp.concatenate(
+        [tube + jnp.arange(SHEATH_ACTIONS), other + jnp.array([INSERT, RETRACT])]
+    )
+    # The sheath follows where its tip's branch has room for it and the wall
+    # does not hold it yet (a loaded sheath spends the force budget of every
+    # command); retracting the other tube relieves it.
     k_sheath = _sheath_branch(model, es, lines, num)
-    roomy = radius[k_sheath] > model.r_sheath + cfg.sheath_clearance
-    other_bonus = jnp.where(endo & roomy, cfg.follow_bonus, -cfg.switch_cost)
-    bonus = jnp.concatenate([jnp.zeros(SHEATH_ACTIONS), other_bonus[None]])
+    sheath_force = jnp.max(es.robot.contact_force[: 2 * model.n_sheath])
+    follow = endo & (radius[k_sheath] > model.r_sheath + cfg.sheath_clearance) & (
+        sheath_force < cfg.follow_force
+    )
+    other_bonus = jnp.where(follow, cfg.follow_bonus, -cfg.switch_cost)
+    bonus = jnp.concatenate([jnp.zeros(SHEATH_ACTIONS), jnp.stack([other_bonus, -cfg.switch_cost])])
     tip0, _ = physics.tip_pose(model, es.robot)
     _, _, s0, _ = _project(lines, num, tip0, es.k)
     r_tube = jnp.where(endo, model.r_endo, model.r_sheath)

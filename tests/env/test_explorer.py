@@ -13,6 +13,7 @@ from jaxbroncho.env.explorer import (
     aim_point,
     explorer_action,
     lookahead_action,
+    lookahead_scores,
 )
 
 
@@ -113,6 +114,8 @@ def test_lookahead_weighs_the_simulated_contact_force(env):
     cfg = ExplorerConfig(noise=0.0, temperature=0.0, w_align=0.0, w_off=0.0, w_stall=0.0,
                          force_soft=0.0, w_force=100.0, follow_bonus=0.0, switch_cost=0.0)
     pick = int(lookahead_action(env, es, jax.random.PRNGKey(0), cfg))
-    forces = {a: float(jnp.max(solve(robot, a).contact_force)) for a in (0, 1, 2, 3, 4, 5, 6)}
+    candidates, _ = lookahead_scores(env, es, cfg)
+    assert sorted(np.asarray(candidates).tolist()) == list(range(8))  # sheath's six, endo in/out
+    forces = {int(a): float(jnp.max(solve(robot, a).contact_force)) for a in candidates}
     assert forces[pick] <= min(forces.values()) + 1e-3
     assert forces[pick] < f_now
