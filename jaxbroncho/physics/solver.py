@@ -9,10 +9,9 @@ with W_m = k_c max(phi_m, 0) n_m the wall's penalty force on sample m
 (reversed) and W_tip -= F for an optional dead tip load F. It is solved by
 damped Newton with the exact analytic Jacobian: the bending diagonal, the
 contact term sum_m J_m^T C_m J_m with C_m = dW_m/dp (the stencil's exact
-depth gradient and normal derivative, so not symmetric) from 3x3 suffix
-sums along the chain, and the geometric stiffness of the loads in closed
-form A_a^T (S_b - tr S_b I) A_b for joints a <= b; both are rank 9 above and
-below the diagonal, so the matrix is two (2N, 9) x (9, 2N) products. A
+depth gradient and normal derivative, so not symmetric) assembled in O(N^2)
+from 3x3 suffix sums along the chain, and the geometric stiffness of the
+loads in closed form A_a^T (S_b - tr S_b I) A_b for joints a <= b. A
 Marquardt damping (mu diag, adapted per iteration) handles indefinite
 Jacobians (buckling); the system is solved by LU. Steps are capped per joint
 and taken by a three-point line search: the longest that lowers the total
@@ -26,27 +25,20 @@ the wall beyond ``force_limit`` is cut back to 1/2, 1/4 or none of it, so
 the wall is never loaded beyond the limit and deep penetrations cannot
 build up. The evaluation of
 the accepted line-search point is the next iteration's, so an iteration
-costs one Jacobian and three residual evaluations. Under ``vmap`` the search
-has its own batch rule (``_search_batch``): after the first iterations only
-the robots still iterating go on, compacted into smaller buffers, so the
-batch no longer pays the slowest robot's iteration count on every lane.
+costs one Jacobian and three residual evaluations.
 
 The solution is differentiated implicitly (``jax.lax.custom_root``): the
 tangent solves J dtheta = -dr/dparams with the exact Jacobian of r at the
 accepted actuation, so gradients flow from actuation, material and the wall
 to the shape without unrolling the iterations (the accepted fraction is
-piecewise constant, and the search's outputs carry no tangent). A
-non-finite result is rejected: the state keeps its last finite shape and
-actuation and sets ``nonfinite``.
+piecewise constant). A non-finite result is rejected: the state keeps its
+last finite shape and actuation and sets ``nonfinite``.
 """
 
 from __future__ import annotations
 
-from functools import partial
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from jaxbroncho.airways.sdf import SDFGrid
@@ -94,61 +86,33 @@ def _skew_rows(v):
     ], -2)
 
 
-def _t(a):
-    return jnp.swapaxes(a, -1, -2)
+def _chain_gram(upper_l, upper_r, lower_l, lower_r):
+    """(2N, 2N) matrix of a serial chain from per-joint factors.
 
-
-@struct.dataclass
-class _Chain:
-    """dr/dtheta (2N, 2N) of the serial chain from per-joint generators.
-
-    Block (j, k) (2 x 2; joints j, k) is gn[j] + geo[j] for j == k,
-    up_l[j]^T up_r[k] for j < k and lo_l[j]^T lo_r[k] for j > k; the
-    generators are (N, 9, 2): six rows for the contact term, three for the
-    geometric stiffness, so the whole matrix is two (2N, 9) x (9, 2N)
-    products. gn (N, 2, 2) is the diagonal of the bending and contact part
-    (whose diagonal scales the Marquardt damping), geo (N, 2, 2) that of the
-    geometric part.
+    Entry ((j,p), (k,q)) is upper_l[j][:, p] . upper_r[k][:, q] for j <= k
+    and lower_l[j][:, p] . lower_r[k][:, q] for j > k (all (N, 6, 2)).
     """
+    n = upper_l.shape[0]
 
-    gn: jax.Array
-    geo: jax.Array
-    up_l: jax.Array
-    up_r: jax.Array
-    lo_l: jax.Array
-    lo_r: jax.Array
+    def rows(t):
+        return jnp.transpose(t, (0, 2, 1)).reshape(2 * n, 6)
 
-    def matrix(self):
-        """(2N, 2N) the matrix, row and column (joint, angle)."""
-        n, r = self.up_l.shape[:2]
-
-        def rows(t):  # (N, r, 2) -> (2N, r)
-            return jnp.swapaxes(t, 1, 2).reshape(2 * n, r)
-
-        up = rows(self.up_l) @ rows(self.up_r).T
-        lo = rows(self.lo_l) @ rows(self.lo_r).T
-        blocks = jnp.tile((self.gn + self.geo).reshape(2 * n, 2), (1, n))
-        ja = jnp.repeat(jnp.arange(n), 2)
-        return jnp.where(ja[:, None] < ja[None, :], up,
-                         jnp.where(ja[:, None] > ja[None, :], lo, blocks))
-
-    def damped(self, mu):
-        """(2N, 2N) the matrix plus mu |diag(gn)| on its diagonal (Marquardt)."""
-        dg = jnp.abs(jnp.diagonal(self.gn, axis1=-2, axis2=-1)).reshape(-1)
-        return self.matrix() + jnp.diag(mu * dg)
+    up = rows(upper_l) @ rows(upper_r).T
+    lo = rows(lower_l) @ rows(lower_r).T
+    ja = jnp.repeat(jnp.arange(n), 2)
+    return jnp.where(ja[:, None] <= ja[None, :], up, lo)
 
 
-def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> _Chain:
-    """dr/dtheta as a ``_Chain``: contact (with bending) and geometric stiffness.
+def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc):
+    """Contact (2N, 2N) and geometric-stiffness (2N, 2N) parts of dr/dtheta.
 
     The contact part is bending + sum_m J_m^T C_m J_m with J_m = dp_m/dtheta
     and C_m = d(k phi^+ n)/dp = k [phi_m > 0] n_m dphi_m^T + k phi_m^+ dn_m
     (exact for the stencil, so not symmetric). Joint j moves sample m (on
     element e_m >= j) by J_mj = ([x_j]x - [p_m]x) A_j, so block (j, k) only
     needs 3x3 suffix sums, over the elements past b = max(j, k), of C,
-    C [p]x, C^T [p]x and [p]x^T C [p]x: rank-6 generators per joint, no
-    (M, 2N, 3) tensor. The geometric part is the closed form
-    A_a^T (S_b - tr S_b I) A_b for a < b (rank 3), its transpose below.
+    C [p]x, C^T [p]x and [p]x^T C [p]x: O(N^2), no (M, 2N, 3) tensor. The
+    geometric part is the closed form A_a^T (S_b - tr S_b I) A_b.
 
     Args:
       touching: (M,) bool, the samples whose normal stiffness counts
@@ -162,32 +126,35 @@ def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> _Chain:
     act = touching.astype(phi.dtype) * kc
     c = (act[:, None, None] * normal[:, :, None] * dphi[:, None, :]
          + (kc * jnp.maximum(phi, 0.0))[:, None, None] * dn)  # (M, 3, 3)
+    ct = jnp.swapaxes(c, -1, -2)
     pm = _skew_rows(kin.samples)
     cp = c @ pm
     s0, s1, s1b, s2 = (_suffix(t.reshape(n, 2, 3, 3).sum(1))
-                       for t in (c, cp, _t(c) @ pm, _t(pm) @ cp))
+                       for t in (c, cp, ct @ pm, jnp.swapaxes(pm, -1, -2) @ cp))
+    t = jnp.swapaxes
     xk = _skew_rows(x)
     lj = xk @ axes
     # j <= k (b = k): A_j^T [X_j^T S0 X_k - X_j^T S1 - S1b^T X_k + S2]_k A_k.
     upper_l = jnp.concatenate([lj, axes], axis=1)
-    upper_r = jnp.concatenate([(s0 @ xk - s1) @ axes, (s2 - _t(s1b) @ xk) @ axes], axis=1)
+    upper_r = jnp.concatenate([(s0 @ xk - s1) @ axes, (s2 - t(s1b, -1, -2) @ xk) @ axes], axis=1)
     # j > k (b = j): the same sum with the S of joint j on the left.
-    lower_l = jnp.concatenate([_t(s0) @ lj - s1b @ axes, _t(s2) @ axes - _t(s1) @ lj], axis=1)
-    lower_r = upper_l
-    gn = (lay.stiffness[:, None, None] * jnp.eye(2, dtype=phi.dtype)
-          + _t(upper_l) @ upper_r)
+    lower_l = jnp.concatenate([t(s0, -1, -2) @ lj - s1b @ axes,
+                               t(s2, -1, -2) @ axes - t(s1, -1, -2) @ lj], axis=1)
+    lower_r = jnp.concatenate([lj, axes], axis=1)
+    h_gn = jnp.diag(jnp.repeat(lay.stiffness, 2)) + _chain_gram(upper_l, upper_r,
+                                                                lower_l, lower_r)
 
-    pw = (kin.samples[:, :, None] * w[:, None, :]).reshape(n, 2, 3, 3).sum(1)
+    pw = jnp.einsum("mi,mj->mij", kin.samples, w).reshape(n, 2, 3, 3).sum(1)
     fw = w.reshape(n, 2, 3).sum(1)
-    s = _suffix(pw) - x[:, :, None] * _suffix(fw)[:, None, :]  # (N, 3, 3)
+    s = _suffix(pw) - jnp.einsum("ji,jk->jik", x, _suffix(fw))  # (N, 3, 3)
     q = s - jnp.trace(s, axis1=1, axis2=2)[:, None, None] * jnp.eye(3, dtype=s.dtype)
-    qa = q @ axes  # A_a^T Q_b A_b = axes_a^T qa_b
-    geo = 0.5 * (_t(axes) @ qa + _t(qa) @ axes)
-    return _Chain(gn=gn, geo=geo,
-                  up_l=jnp.concatenate([upper_l, axes], axis=1),
-                  up_r=jnp.concatenate([upper_r, qa], axis=1),
-                  lo_l=jnp.concatenate([lower_l, qa], axis=1),
-                  lo_r=jnp.concatenate([lower_r, axes], axis=1))
+    a2 = jnp.transpose(axes, (1, 0, 2)).reshape(3, 2 * n)  # column (j, p)
+    qa = jnp.transpose(jnp.einsum("bij,bjq->biq", q, axes), (1, 0, 2)).reshape(3, 2 * n)
+    uq = a2.T @ qa  # uq[(a,p), (b,q)] = A_a^T S_b A_b
+    ja = jnp.repeat(jnp.arange(n), 2)
+    geo = jnp.where(ja[:, None] < ja[None, :], uq,
+                    jnp.where(ja[:, None] > ja[None, :], uq.T, 0.5 * (uq + uq.T)))
+    return h_gn, geo
 
 
 @struct.dataclass
@@ -246,9 +213,11 @@ class _Problem:
     def direction(self, theta, lay, ev, mu):
         """(N, 2) rad: the Levenberg-Marquardt-damped Newton step, capped per joint."""
         model = self.model
-        ch = _jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
-                       ev.w, model.contact_stiffness)
-        d = jnp.linalg.solve(ch.damped(mu), -ev.r.reshape(-1)).reshape(theta.shape)
+        h_gn, geo = _jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                              ev.w, model.contact_stiffness)
+        diag = jnp.abs(jnp.diag(h_gn))
+        mat = h_gn + geo + jnp.diag(mu * diag)
+        d = jnp.linalg.solve(mat, -ev.r.reshape(-1)).reshape(theta.shape)
         d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
         big = jnp.max(jnp.abs(d))
         return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
@@ -322,225 +291,6 @@ def _lerp(a: Actuation, b: Actuation, t) -> Actuation:
     return Actuation.from_vector(a.vector + t * (b.vector - a.vector))
 
 
-@struct.dataclass
-class _Search:
-    """One robot's fixed data of a stall search (see ``stall_search``).
-
-    entry (3,) m, base (3, 3), tip_force (3,) N: the ``_Problem``; prev, cmd:
-    ``Actuation`` of the previous shape and of the command; theta (N, 2) rad,
-    converged () bool, residual () N m: the previous shape's; limit () N;
-    v_pred (N, 2) rad: the move linearised at the previous shape.
-    """
-
-    entry: jax.Array
-    base: jax.Array
-    tip_force: jax.Array
-    prev: Actuation
-    cmd: Actuation
-    theta: jax.Array
-    converged: jax.Array
-    residual: jax.Array
-    limit: jax.Array
-    v_pred: jax.Array
-
-
-@struct.dataclass
-class _Iterate:
-    """The Newton loop's carry: theta (N, 2), its ``_Eval``, stall trial k,
-    iterations in this trial it, in all total, damping mu, done."""
-
-    theta: jax.Array
-    ev: _Eval
-    k: jax.Array
-    it: jax.Array
-    total: jax.Array
-    mu: jax.Array
-    done: jax.Array
-
-
-def _lay_of(model, s: _Search, k):
-    return rod.layout(model, _lerp(s.prev, s.cmd, jnp.asarray(_FRACTIONS, s.theta.dtype)[k]))
-
-
-def _guess(s: _Search, k):
-    # Fraction 0 is the previous layout: start exactly at the previous
-    # shape (moving it would add rounding that can exceed tol).
-    frac = jnp.asarray(_FRACTIONS, s.theta.dtype)[k]
-    return jnp.where(frac == 0.0, s.theta, s.theta + frac * s.v_pred)
-
-
-def _search_start(model, grid, state, entry, base, tip_force):
-    """(``_Search``, ``_Iterate``): the linearised warm start of the whole command."""
-    dt = state.theta.dtype
-    prev, cmd = state.solved_actuation, state.actuation
-    kc = model.contact_stiffness
-    held = jnp.where(state.converged, jnp.max(state.contact_force), 0.0)
-    limit = jnp.maximum(model.force_limit, held)
-    prob = _Problem(model, grid, entry, base, tip_force)
-    # Warm start from the move linearised at the previous shape: along the
-    # move (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt and
-    # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``_predicted_gap``).
-    # Pass 1 uses the contacts of the previous shape; pass 2 also counts as
-    # touching the samples pass 1 sees closing their gap. (Starting the
-    # search at the fraction this predicts to reach the force limit was too
-    # pessimistic: the rod slides along the wall, which the linearisation
-    # misses, and 35-40% of explorer commands stalled at 0.1-0.2 N.)
-    lay_prev = rod.layout(model, prev)
-
-    def at(t):
-        return prob.eval(state.theta, rod.layout(model, _lerp(prev, cmd, t)))
-
-    ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
-
-    def rate(active):
-        ch = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
-                       (ev_p.dn, ev_p.dphi), ev_p.w, kc)
-        v = jnp.linalg.solve(ch.damped(_MU_MIN), -ev_t.r.reshape(-1)).reshape(
-            state.theta.shape)
-        v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
-        return v, _predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
-
-    touching = ev_p.phi > 0.0
-    _, rise1 = rate(touching)
-    closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
-    v_pred, _ = rate(touching | closes)
-    s = _Search(entry=entry, base=base, tip_force=tip_force, prev=prev, cmd=cmd,
-                theta=state.theta, converged=state.converged, residual=state.residual,
-                limit=limit, v_pred=v_pred)
-    lay0 = _lay_of(model, s, 0)  # the whole command first
-    theta0 = _guess(s, 0)
-    ev0 = prob.eval(theta0, lay0)
-    conv0, _, fmax0 = prob.converged(lay0, ev0)
-    zero = jnp.zeros((), jnp.int32)
-    return s, _Iterate(theta=theta0, ev=ev0, k=zero, it=zero, total=zero,
-                       mu=jnp.asarray(_MU_START, dt), done=conv0 & (fmax0 <= limit))
-
-
-def _search_iterate(model, grid, s: _Search, c: _Iterate, budget: int) -> _Iterate:
-    """Newton iterations of the stall search until done or ``total`` reaches budget.
-
-    A robot's iterates depend on its own data only, so stopping at a budget
-    and carrying on later (``_search_batch``) repeats the same sequence.
-    """
-    prob = _Problem(model, grid, s.entry, s.base, s.tip_force)
-    last = len(_FRACTIONS) - 1
-    limit = s.limit
-
-    def cond(c):
-        return (c.total < budget) & ~c.done
-
-    def body(c):
-        lay = _lay_of(model, s, c.k)
-        conv, _, fmax = prob.converged(lay, c.ev)
-        accept = conv & ((fmax <= limit) | (c.k == last))
-        d = prob.direction(c.theta, lay, c.ev, c.mu)
-        # A trial whose root loads the wall past the limit stalls, and so does
-        # one whose iterate is still far past it after ``trial_iters``
-        # iterations. Slow convergence alone is no stall: early iterates of a
-        # move into the wall overshoot the root's force, and commands that
-        # take 10-25 iterations at 0.1 N of contact are common in the airway.
-        over = (fmax > limit) & (conv | ((c.it + 1 >= model.trial_iters)
-                                         & (fmax > _EARLY_OVER * limit)))
-        reject = ~accept & (c.k < last) & over
-        k_next = jnp.where(reject, c.k + 1, c.k)
-        lay_next = _lay_of(model, s, k_next)
-        g = _guess(s, k_next)
-        stepped, ev_s, mu_next = prob.line_search(c.theta, lay, c.ev, d, c.mu, g, lay_next,
-                                                  reject)
-        theta_next = jnp.where(accept, c.theta, stepped)
-        ev_next = _select(accept, c.ev, ev_s)
-        lay_n = _select(reject, lay_next, lay)
-        conv_n, _, fmax_n = prob.converged(lay_n, ev_next)
-        done = conv_n & ((fmax_n <= limit) | (k_next == last))
-        return _Iterate(theta=theta_next, ev=ev_next, k=k_next,
-                        it=jnp.where(reject, 0, c.it + 1),
-                        total=c.total + (~accept).astype(jnp.int32), mu=mu_next, done=done)
-
-    return jax.lax.while_loop(cond, body, c)
-
-
-def _search_result(model, s: _Search, c: _Iterate):
-    """``stall_search``'s outputs from the final iterate."""
-    last = len(_FRACTIONS) - 1
-    prob = _Problem(model, None, s.entry, s.base, s.tip_force)
-    conv, res, _ = prob.converged(_lay_of(model, s, c.k), c.ev)
-    # Out of budget before the tolerance: keep the previous shape instead (a
-    # stall), so an unconverged iterate (possibly deep in the wall) is never
-    # what the next step starts from. (Carrying such iterates over left 0.6%
-    # of random-action steps unconverged, and 10 of 80 UL5 explorer trials on
-    # the 3 N force exit.)
-    back = ~conv & (c.k != last)
-    k = jnp.where(back, last, c.k)
-    theta = jnp.where(back, s.theta, c.theta)
-    conv = jnp.where(back, s.converged, conv)
-    res = jnp.where(back, s.residual, res)
-    return jnp.asarray(_FRACTIONS, s.theta.dtype)[k], theta, c.total, conv, res
-
-
-def _search_one(model, grid, state, entry, base, tip_force):
-    s, c = _search_start(model, grid, state, entry, base, tip_force)
-    return _search_result(model, s, _search_iterate(model, grid, s, c, model.max_iters))
-
-
-# Tail compaction under vmap: the whole batch runs the first budget, then the
-# robots still iterating continue in buffers of batch / divisor lanes up to
-# each next budget (the last is ``max_iters``), as many buffers as they fill.
-_TAIL = ((4, 1), (8, 4), (12, 16), (None, 64))  # (total iterations reached, batch divisor)
-
-
-def _search_batch(axis_size, in_batched, model, grid, state, entry, base, tip_force):
-    """``custom_vmap`` rule of the search: same per-robot result, compacted tail.
-
-    Under plain ``vmap`` the ``while_loop`` runs every lane until the slowest
-    robot of the batch is done (4 iterations on average, 16-32 for the
-    slowest of 1024). Here each stage runs only a buffer of the robots that
-    are still iterating (picked by ``top_k``), gathered from the batch and
-    scattered back, until none is left below the stage's budget; a robot
-    never misses an iteration it would have had, it only shares its lanes
-    with fewer others.
-    """
-    mb, gb = in_batched[0], in_batched[1]
-
-    def axes(b):
-        return jax.tree_util.tree_map(lambda x: 0 if x else None, b)
-
-    s, c = jax.vmap(_search_start, in_axes=tuple(axes(b) for b in in_batched))(
-        model, grid, state, entry, base, tip_force)
-
-    def run(budget, model, grid, s, c):
-        return jax.vmap(partial(_search_iterate, budget=budget),
-                        in_axes=(axes(mb), axes(gb), 0, 0))(model, grid, s, c)
-
-    for budget, div in _TAIL:
-        budget = model.max_iters if budget is None else min(budget, model.max_iters)
-        size = -(-axis_size // div)
-        if size >= axis_size:
-            c = run(budget, model, grid, s, c)
-            continue
-
-        def pending(c, budget=budget):
-            return ~c.done & (c.total < budget)
-
-        def buffer(c, budget=budget, size=size):
-            _, idx = jax.lax.top_k(pending(c, budget).astype(jnp.float32), size)
-
-            def take(t, b=None):
-                b = jax.tree_util.tree_map(lambda _: True, t) if b is None else b
-                return jax.tree_util.tree_map(lambda x, bx: x[idx] if bx else x, t, b)
-
-            sub = run(budget, take(model, mb), take(grid, gb), take(s), take(c))
-            return jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y), c, sub)
-
-        c = jax.lax.while_loop(lambda c, p=pending: jnp.any(p(c)), buffer, c)
-    out = jax.vmap(_search_result, in_axes=(axes(mb), 0, 0))(model, s, c)
-    return out, jax.tree_util.tree_map(lambda _: True, out)
-
-
-_search_v = jax.custom_batching.custom_vmap(_search_one)
-_search_v.def_vmap(_search_batch)
-
-
-@jax.custom_jvp
 def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
                  base: jax.Array, tip_force: jax.Array):
     """Largest admissible fraction of the commanded actuation change, and its shape.
@@ -561,9 +311,8 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     previous layout and is always accepted once converged.
 
     All of it shares one ``while_loop`` of at most ``model.max_iters`` Newton
-    iterations. Under ``vmap`` the batch rule ``_search_batch`` runs the
-    robots still iterating after a few iterations in smaller buffers, with
-    the same per-robot result. A solve that has not met the tolerance within that returns the
+    iterations (under ``vmap`` the batch runs until its slowest robot is
+    done). A solve that has not met the tolerance within that returns the
     previous shape (fraction 0, a stall); only if that fraction itself did
     not converge is the last iterate returned, with ``converged`` False, and
     the next ``solve`` carries on from it.
@@ -580,24 +329,101 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
         m) moves r by ~1e-5 N m between two evaluations of the same shape,
         the size of ``tol``.
     """
-    return _search_v(model, grid, state, entry, base, tip_force)
+    dt = state.theta.dtype
+    prev, cmd = state.solved_actuation, state.actuation
+    fracs = jnp.asarray(_FRACTIONS, dt)
+    last = len(_FRACTIONS) - 1
+    kc = model.contact_stiffness
+    held = jnp.where(state.converged, jnp.max(state.contact_force), 0.0)
+    limit = jnp.maximum(model.force_limit, held)
+    prob = _Problem(model, grid, entry, base, tip_force)
 
+    def lay_of(k):
+        return rod.layout(model, _lerp(prev, cmd, fracs[k]))
 
-@stall_search.defjvp
-def _stall_search_jvp(primals, tangents):
-    # The search is a root finder whose derivative ``equilibrium`` supplies
-    # implicitly (``custom_root`` ignores the guess's tangent) and whose
-    # fraction is piecewise constant, so its outputs carry no tangent: the
-    # Newton loop is not differentiated (forward mode used to unroll it).
-    del tangents
-    out = stall_search(*primals)
+    def guess(k):
+        # Fraction 0 is the previous layout: start exactly at the previous
+        # shape (moving it would add rounding that can exceed tol).
+        return jnp.where(fracs[k] == 0.0, state.theta, state.theta + fracs[k] * v_pred)
 
-    def zero(x):
-        if jnp.issubdtype(x.dtype, jnp.inexact):
-            return jnp.zeros_like(x)
-        return np.zeros(x.shape, jax.dtypes.float0)
+    # Warm start from the move linearised at the previous shape: along the
+    # move (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt and
+    # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``_predicted_gap``).
+    # Pass 1 uses the contacts of the previous shape; pass 2 also counts as
+    # touching the samples pass 1 sees closing their gap. (Starting the
+    # search at the fraction this predicts to reach the force limit was too
+    # pessimistic: the rod slides along the wall, which the linearisation
+    # misses, and 35-40% of explorer commands stalled at 0.1-0.2 N.)
+    lay_prev = lay_of(last)
 
-    return out, jax.tree_util.tree_map(zero, out)
+    def at(t):
+        return prob.eval(state.theta, rod.layout(model, _lerp(prev, cmd, t)))
+
+    ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
+
+    def rate(active):
+        h_gn, geo = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
+                              (ev_p.dn, ev_p.dphi), ev_p.w, kc)
+        mat = h_gn + geo + jnp.diag(_MU_MIN * jnp.abs(jnp.diag(h_gn)))
+        v = jnp.linalg.solve(mat, -ev_t.r.reshape(-1)).reshape(state.theta.shape)
+        v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
+        return v, _predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
+
+    touching = ev_p.phi > 0.0
+    _, rise1 = rate(touching)
+    closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
+    v_pred, _ = rate(touching | closes)
+
+    def cond(c):
+        _, _, _, _, total, _, done = c
+        return (total < model.max_iters) & ~done
+
+    def body(c):
+        theta, ev, k, it, total, mu, _ = c
+        lay = lay_of(k)
+        conv, _, fmax = prob.converged(lay, ev)
+        accept = conv & ((fmax <= limit) | (k == last))
+        d = prob.direction(theta, lay, ev, mu)
+        # A trial whose root loads the wall past the limit stalls, and so does
+        # one whose iterate is still far past it after ``trial_iters``
+        # iterations. Slow convergence alone is no stall: early iterates of a
+        # move into the wall overshoot the root's force, and commands that
+        # take 10-25 iterations at 0.1 N of contact are common in the airway.
+        over = (fmax > limit) & (conv | ((it + 1 >= model.trial_iters)
+                                         & (fmax > _EARLY_OVER * limit)))
+        reject = ~accept & (k < last) & over
+        k_next = jnp.where(reject, k + 1, k)
+        lay_next = lay_of(k_next)
+        g = guess(k_next)
+        stepped, ev_s, mu_next = prob.line_search(theta, lay, ev, d, mu, g, lay_next, reject)
+        theta_next = jnp.where(accept, theta, stepped)
+        ev_next = _select(accept, ev, ev_s)
+        lay_n = _select(reject, lay_next, lay)
+        conv_n, _, fmax_n = prob.converged(lay_n, ev_next)
+        k_new = k_next
+        done = conv_n & ((fmax_n <= limit) | (k_new == last))
+        return (theta_next, ev_next, k_new, jnp.where(reject, 0, it + 1),
+                total + (~accept).astype(jnp.int32), mu_next, done)
+
+    lay0 = lay_of(0)  # the whole command first
+    theta0 = guess(0)
+    ev0 = prob.eval(theta0, lay0)
+    conv0, _, fmax0 = prob.converged(lay0, ev0)
+    init = (theta0, ev0, jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
+            conv0 & (fmax0 <= limit))
+    theta, ev, k, _, total, _, _ = jax.lax.while_loop(cond, body, init)
+    conv, res, _ = prob.converged(lay_of(k), ev)
+    # Out of budget before the tolerance: keep the previous shape instead (a
+    # stall), so an unconverged iterate (possibly deep in the wall) is never
+    # what the next step starts from. (Carrying such iterates over left 0.6%
+    # of random-action steps unconverged, and 10 of 80 UL5 explorer trials on
+    # the 3 N force exit.)
+    back = ~conv & (k != last)
+    k = jnp.where(back, last, k)
+    theta = jnp.where(back, state.theta, theta)
+    conv = jnp.where(back, state.converged, conv)
+    res = jnp.where(back, state.residual, res)
+    return fracs[k], theta, total, conv, res
 
 
 def equilibrium(model: RobotModel, grid, lay: rod.Layout, theta: jax.Array,

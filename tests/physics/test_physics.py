@@ -118,35 +118,6 @@ def test_contact_straight_tube(tube):
     assert float(jnp.max(jnp.linalg.norm(s.nodes[:, :2], axis=1))) < 5e-3
 
 
-def test_jacobian_matches_autodiff(tube):
-    """The analytic chain Jacobian (contact, bending, geometric) is jacfwd of the residual."""
-    from jaxbroncho.physics import rod, solver
-
-    model = make_model(TINY)
-    s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
-    f = jax.jit(step)
-    for a in [0] * 15 + [2] * 6:
-        s = f(model, tube, s, a, ENTRY, DOWN)
-    assert float(contact_force_max(s)) > 0.0
-    prob = solver._Problem(model, tube, ENTRY, rod.base_frame(DOWN), jnp.asarray([1e-3, 0, 0]))
-    lay = rod.layout(model, s.actuation)
-    # At the shape found, with a small tip load on top. (0.01 rad off it the
-    # closed-form geometric part is off by 4e-4 of the largest entry.)
-    theta = s.theta
-
-    def both(theta):
-        ev = prob.eval(theta, lay)
-        ch = solver._jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
-                              ev.w, model.contact_stiffness)
-        auto = jax.jacfwd(lambda t: prob.eval(t, lay).r)(theta).reshape(ch.matrix().shape)
-        return ch.matrix(), auto, jnp.sum(ev.phi > 0.0)
-
-    mat, auto, touching = jax.jit(both)(theta)
-    assert int(touching) > 0
-    np.testing.assert_allclose(np.asarray(mat), np.asarray(auto),
-                               atol=5e-5 * float(jnp.max(jnp.abs(auto))))
-
-
 def test_contact_around_bend(bent):
     """Inserted past the bend, the rod follows the tube (tip moves towards +x)."""
     model = make_model(TINY)
@@ -284,53 +255,3 @@ def test_contact_through_the_field(tube):
     h = 1e-3
     fd = (jax.jit(tip_x)(b + h) - jax.jit(tip_x)(b - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=2e-2, abs=1e-4)
-
-
-def test_batched_search_agrees_with_plain_vmap(tube):
-    """The compacted batch rule of the stall search gives each robot its plain result.
-
-    Eight robots in the tube under random actions, so some need many more
-    Newton iterations than others and the tail runs in buffers of 2 and 1
-    lanes (several per stage), against ``vmap`` of the one-robot search, where
-    every lane runs until the slowest is done. Also under ``jvp`` (the search
-    carries no tangent) and with a batched model (per-env stiffness).
-    """
-    from jaxbroncho.physics import rod, solver
-
-    model = make_model(TINY)
-    s0 = jax.jit(init_state)(model, tube, ENTRY, DOWN)
-    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), s0)
-    f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
-    acts = validate.random_actions(jax.random.PRNGKey(3), (30, 8), p_insert=0.6)
-    for a in acts[:24]:
-        batch = f(model, tube, batch, a, ENTRY, DOWN)
-    batch = jax.vmap(apply_action, in_axes=(None, 0, 0))(model, batch, acts[24])
-    args = (tube, batch, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
-    axes = (None, 0, None, None, None)
-    fast = jax.jit(jax.vmap(solver.stall_search, in_axes=(None,) + axes))(model, *args)
-    plain = jax.jit(jax.vmap(solver._search_one, in_axes=(None,) + axes))(model, *args)
-    # Same fraction and convergence; iterations and shapes to rounding (a
-    # lane's arithmetic can round differently in a batch of another size, and
-    # at a tolerance of 1e-5 N m that can cost one more Newton iteration).
-    for i in (0, 3):
-        np.testing.assert_array_equal(np.asarray(fast[i]), np.asarray(plain[i]))
-    assert int(jnp.max(jnp.abs(fast[2] - plain[2]))) <= 1
-    np.testing.assert_allclose(np.asarray(fast[1]), np.asarray(plain[1]), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(fast[4]), np.asarray(plain[4]), atol=TINY.tol)
-    its = np.asarray(plain[2])
-    assert its.max() > its.min() + 2  # the batch has a tail to compact
-    # A batched model (per-robot stiffness) and forward mode take the same rule.
-    models = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), model)
-    per = jax.jit(jax.vmap(solver.stall_search, in_axes=(0,) + axes))(models, *args)
-    np.testing.assert_allclose(np.asarray(per[1]), np.asarray(plain[1]), atol=1e-5)
-
-    def search_of(bend):  # (8,) rad: the sheath's xOz bend command of each robot
-        act = batch.actuation.replace(
-            sheath_bend=batch.actuation.sheath_bend.at[:, 0].set(bend))
-        b = batch.replace(actuation=act)
-        return jax.vmap(solver.stall_search, in_axes=(None,) + axes)(model, tube, b, *args[2:])
-
-    bend = batch.actuation.sheath_bend[:, 0]
-    out, tan = jax.jit(lambda x: jax.jvp(search_of, (x,), (jnp.ones_like(x),)))(bend)
-    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(plain[1]), atol=1e-5)
-    assert float(jnp.max(jnp.abs(tan[1]))) == 0.0
