@@ -174,7 +174,7 @@ def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -
     return jnp.stack([jnp.interp(s_aim, s, pts[:, i]) for i in range(3)])
 
 
-def _misalignment(env: BronchoEnv, model, robot, lines, num, radius, k, cfg) -> jax.Array:
+def _misalignment(model, robot, lines, num, radius, k, cfg) -> jax.Array:
     """() rad: angle between the tip's direction and the aim point."""
     tip, rot = physics.tip_pose(model, robot)
     ahead = jnp.clip(cfg.lookahead_radii * radius[k], cfg.lookahead_min, cfg.lookahead)
@@ -308,7 +308,7 @@ def lookahead_scores(
         force = jnp.max(robot.contact_force)
         return (
             (s1 - s0) / model.step_translation
-            - cfg.w_align * _misalignment(env, model, robot, lines, num, radius, k, cfg)
+            - cfg.w_align * _misalignment(model, robot, lines, num, radius, k, cfg)
             - cfg.w_force * jnp.maximum(force - cfg.force_soft, 0.0)
             - cfg.w_off * jnp.maximum(off - clearance, 0.0) / clearance
             - cfg.w_stall * robot.stalled
