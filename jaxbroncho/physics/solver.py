@@ -16,7 +16,8 @@ Marquardt damping (mu diag, adapted per iteration) handles indefinite
 Jacobians (buckling); the system is solved by LU. Steps are capped per joint
 and taken by a three-point line search: the longest that lowers the total
 potential energy (Armijo), else the one that lowers |r|^2 most; iterations
-stop when max |r| < tol + rtol * L sum|W|.
+stop when max |r| < tol + rtol * L sum|W| + k_c eps |p| L sqrt(n_touching)
+(the float32 rounding floor, ``_Problem.tolerance``).
 
 ``stall_search`` wraps Newton in a continuation on the actuation that models
 force-limited actuators: the commanded change is solved from a warm start
@@ -199,16 +200,31 @@ class _Problem:
         return (bend + 0.5 * kc * jnp.sum(jnp.maximum(ev.phi, 0.0) ** 2)
                 - jnp.dot(self.tip_force, ev.kin.nodes[-1]))
 
-    def tolerance(self, lay, w):
-        """() N m: tol + rtol * L * sum_m |W_m| (the residual's rounding floor)."""
-        scale = lay.arc[-1] * jnp.sum(jnp.sqrt(jnp.sum(w * w, axis=-1)))
-        return self.model.tol + self.model.rtol * scale
+    def tolerance(self, lay, ev):
+        """() N m: the residual's rounding floor, tol + rtol L sum_m |W_m| + k_c eps |p| L sqrt(n).
+
+        The second term is the rounding of the load moments themselves; the
+        third that of the contact forces: a sample's position is only known
+        to eps |p| (float32 eps 1.2e-7, |p| ~ 0.13 m in world coordinates:
+        ~1.5e-8 m), so its penalty force to k_c eps |p| (3e-4 N) and its
+        moment to L times that, summed over the n touching samples as random
+        errors. Without it a robot leaning on the wall at one sample could
+        stall at max |r| ~ 2e-5 N m, where no step lowers the energy or |r|
+        in float32, and run out of iterations one ulp from equilibrium.
+        """
+        w, kc = ev.w, self.model.contact_stiffness
+        length = lay.arc[-1]
+        scale = length * jnp.sum(jnp.sqrt(jnp.sum(w * w, axis=-1)))
+        touching = jnp.sum((ev.phi > 0.0).astype(w.dtype))
+        position = jnp.finfo(w.dtype).eps * jnp.max(jnp.abs(ev.kin.samples))
+        floor = kc * position * length * jnp.sqrt(touching)
+        return self.model.tol + self.model.rtol * scale + floor
 
     def converged(self, lay, ev):
         """(() bool residual under tolerance, () max |r| N m, () largest contact force N)."""
         res = jnp.max(jnp.abs(ev.r))
         fmax = jnp.max(self.model.contact_stiffness * jnp.maximum(ev.phi, 0.0))
-        return res <= self.tolerance(lay, ev.w), res, fmax
+        return res <= self.tolerance(lay, ev), res, fmax
 
     def direction(self, theta, lay, ev, mu):
         """(N, 2) rad: the Levenberg-Marquardt-damped Newton step, capped per joint."""
