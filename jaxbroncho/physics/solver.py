@@ -38,8 +38,11 @@ last finite shape and actuation and sets ``nonfinite``.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxbroncho.airways.sdf import SDFGrid
@@ -307,6 +310,225 @@ def _lerp(a: Actuation, b: Actuation, t) -> Actuation:
     return Actuation.from_vector(a.vector + t * (b.vector - a.vector))
 
 
+@struct.dataclass
+class _Search:
+    """One robot's fixed data of a stall search (see ``stall_search``).
+
+    entry (3,) m, base (3, 3), tip_force (3,) N: the ``_Problem``; prev, cmd:
+    ``Actuation`` of the previous shape and of the command; theta (N, 2) rad,
+    converged () bool, residual () N m: the previous shape's; limit () N;
+    v_pred (N, 2) rad: the move linearised at the previous shape.
+    """
+
+    entry: jax.Array
+    base: jax.Array
+    tip_force: jax.Array
+    prev: Actuation
+    cmd: Actuation
+    theta: jax.Array
+    converged: jax.Array
+    residual: jax.Array
+    limit: jax.Array
+    v_pred: jax.Array
+
+
+@struct.dataclass
+class _Iterate:
+    """The Newton loop's carry: theta (N, 2), its ``_Eval``, stall trial k,
+    iterations in this trial it, in all total, damping mu, done."""
+
+    theta: jax.Array
+    ev: _Eval
+    k: jax.Array
+    it: jax.Array
+    total: jax.Array
+    mu: jax.Array
+    done: jax.Array
+
+
+def _lay_of(model, s: _Search, k):
+    return rod.layout(model, _lerp(s.prev, s.cmd, jnp.asarray(_FRACTIONS, s.theta.dtype)[k]))
+
+
+def _guess(s: _Search, k):
+    # Fraction 0 is the previous layout: start exactly at the previous
+    # shape (moving it would add rounding that can exceed tol).
+    frac = jnp.asarray(_FRACTIONS, s.theta.dtype)[k]
+    return jnp.where(frac == 0.0, s.theta, s.theta + frac * s.v_pred)
+
+
+def _search_start(model, grid, state, entry, base, tip_force):
+    """(``_Search``, ``_Iterate``): the linearised warm start of the whole command."""
+    dt = state.theta.dtype
+    prev, cmd = state.solved_actuation, state.actuation
+    kc = model.contact_stiffness
+    held = jnp.where(state.converged, jnp.max(state.contact_force), 0.0)
+    limit = jnp.maximum(model.force_limit, held)
+    prob = _Problem(model, grid, entry, base, tip_force)
+    # Warm start from the move linearised at the previous shape: along the
+    # move (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt and
+    # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``_predicted_gap``).
+    # Pass 1 uses the contacts of the previous shape; pass 2 also counts as
+    # touching the samples pass 1 sees closing their gap. (Starting the
+    # search at the fraction this predicts to reach the force limit was too
+    # pessimistic: the rod slides along the wall, which the linearisation
+    # misses, and 35-40% of explorer commands stalled at 0.1-0.2 N.)
+    lay_prev = rod.layout(model, prev)
+
+    def at(t):
+        return prob.eval(state.theta, rod.layout(model, _lerp(prev, cmd, t)))
+
+    ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
+
+    def rate(active):
+        h_gn, geo = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
+                              (ev_p.dn, ev_p.dphi), ev_p.w, kc)
+        mat = h_gn + geo + jnp.diag(_MU_MIN * jnp.abs(jnp.diag(h_gn)))
+        v = jnp.linalg.solve(mat, -ev_t.r.reshape(-1)).reshape(state.theta.shape)
+        v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
+        return v, _predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
+
+    touching = ev_p.phi > 0.0
+    _, rise1 = rate(touching)
+    closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
+    v_pred, _ = rate(touching | closes)
+    s = _Search(entry=entry, base=base, tip_force=tip_force, prev=prev, cmd=cmd,
+                theta=state.theta, converged=state.converged, residual=state.residual,
+                limit=limit, v_pred=v_pred)
+    lay0 = _lay_of(model, s, 0)  # the whole command first
+    theta0 = _guess(s, 0)
+    ev0 = prob.eval(theta0, lay0)
+    conv0, _, fmax0 = prob.converged(lay0, ev0)
+    zero = jnp.zeros((), jnp.int32)
+    return s, _Iterate(theta=theta0, ev=ev0, k=zero, it=zero, total=zero,
+                       mu=jnp.asarray(_MU_START, dt), done=conv0 & (fmax0 <= limit))
+
+
+def _search_iterate(model, grid, s: _Search, c: _Iterate, budget: int) -> _Iterate:
+    """Newton iterations of the stall search until done or ``total`` reaches budget.
+
+    A robot's iterates depend on its own data only, so stopping at a budget
+    and carrying on later (``_search_batch``) repeats the same sequence.
+    """
+    prob = _Problem(model, grid, s.entry, s.base, s.tip_force)
+    last = len(_FRACTIONS) - 1
+    limit = s.limit
+
+    def cond(c):
+        return (c.total < budget) & ~c.done
+
+    def body(c):
+        lay = _lay_of(model, s, c.k)
+        conv, _, fmax = prob.converged(lay, c.ev)
+        accept = conv & ((fmax <= limit) | (c.k == last))
+        d = prob.direction(c.theta, lay, c.ev, c.mu)
+        # A trial whose root loads the wall past the limit stalls, and so does
+        # one whose iterate is still far past it after ``trial_iters``
+        # iterations. Slow convergence alone is no stall: early iterates of a
+        # move into the wall overshoot the root's force, and commands that
+        # take 10-25 iterations at 0.1 N of contact are common in the airway.
+        over = (fmax > limit) & (conv | ((c.it + 1 >= model.trial_iters)
+                                         & (fmax > _EARLY_OVER * limit)))
+        reject = ~accept & (c.k < last) & over
+        k_next = jnp.where(reject, c.k + 1, c.k)
+        lay_next = _lay_of(model, s, k_next)
+        g = _guess(s, k_next)
+        stepped, ev_s, mu_next = prob.line_search(c.theta, lay, c.ev, d, c.mu, g, lay_next,
+                                                  reject)
+        theta_next = jnp.where(accept, c.theta, stepped)
+        ev_next = _select(accept, c.ev, ev_s)
+        lay_n = _select(reject, lay_next, lay)
+        conv_n, _, fmax_n = prob.converged(lay_n, ev_next)
+        done = conv_n & ((fmax_n <= limit) | (k_next == last))
+        return _Iterate(theta=theta_next, ev=ev_next, k=k_next,
+                        it=jnp.where(reject, 0, c.it + 1),
+                        total=c.total + (~accept).astype(jnp.int32), mu=mu_next, done=done)
+
+    return jax.lax.while_loop(cond, body, c)
+
+
+def _search_result(model, s: _Search, c: _Iterate):
+    """``stall_search``'s outputs from the final iterate."""
+    last = len(_FRACTIONS) - 1
+    prob = _Problem(model, None, s.entry, s.base, s.tip_force)
+    conv, res, _ = prob.converged(_lay_of(model, s, c.k), c.ev)
+    # Out of budget before the tolerance: keep the previous shape instead (a
+    # stall), so an unconverged iterate (possibly deep in the wall) is never
+    # what the next step starts from. (Carrying such iterates over left 0.6%
+    # of random-action steps unconverged, and 10 of 80 UL5 explorer trials on
+    # the 3 N force exit.)
+    back = ~conv & (c.k != last)
+    k = jnp.where(back, last, c.k)
+    theta = jnp.where(back, s.theta, c.theta)
+    conv = jnp.where(back, s.converged, conv)
+    res = jnp.where(back, s.residual, res)
+    return jnp.asarray(_FRACTIONS, s.theta.dtype)[k], theta, c.total, conv, res
+
+
+def _search_one(model, grid, state, entry, base, tip_force):
+    s, c = _search_start(model, grid, state, entry, base, tip_force)
+    return _search_result(model, s, _search_iterate(model, grid, s, c, model.max_iters))
+
+
+# Tail compaction under vmap: the whole batch runs the first budget, then the
+# robots still iterating continue in buffers of batch / divisor lanes up to
+# each next budget (the last is ``max_iters``), as many buffers as they fill.
+_TAIL = ((4, 1), (8, 4), (None, 16))  # (total iterations reached, batch divisor)
+
+
+def _search_batch(axis_size, in_batched, model, grid, state, entry, base, tip_force):
+    """``custom_vmap`` rule of the search: same per-robot result, compacted tail.
+
+    Under plain ``vmap`` the ``while_loop`` runs every lane until the slowest
+    robot of the batch is done (4 iterations on average, 16-32 for the
+    slowest of 1024). Here each stage runs only a buffer of the robots that
+    are still iterating (picked by ``top_k``), gathered from the batch and
+    scattered back, until none is left below the stage's budget; a robot
+    never misses an iteration it would have had, it only shares its lanes
+    with fewer others.
+    """
+    mb, gb = in_batched[0], in_batched[1]
+
+    def axes(b):
+        return jax.tree_util.tree_map(lambda x: 0 if x else None, b)
+
+    s, c = jax.vmap(_search_start, in_axes=tuple(axes(b) for b in in_batched))(
+        model, grid, state, entry, base, tip_force)
+
+    def run(budget, model, grid, s, c):
+        return jax.vmap(partial(_search_iterate, budget=budget),
+                        in_axes=(axes(mb), axes(gb), 0, 0))(model, grid, s, c)
+
+    for budget, div in _TAIL:
+        budget = model.max_iters if budget is None else min(budget, model.max_iters)
+        size = -(-axis_size // div)
+        if size >= axis_size:
+            c = run(budget, model, grid, s, c)
+            continue
+
+        def pending(c, budget=budget):
+            return ~c.done & (c.total < budget)
+
+        def buffer(c, budget=budget, size=size):
+            _, idx = jax.lax.top_k(pending(c, budget).astype(jnp.float32), size)
+
+            def take(t, b=None):
+                b = jax.tree_util.tree_map(lambda _: True, t) if b is None else b
+                return jax.tree_util.tree_map(lambda x, bx: x[idx] if bx else x, t, b)
+
+            sub = run(budget, take(model, mb), take(grid, gb), take(s), take(c))
+            return jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y), c, sub)
+
+        c = jax.lax.while_loop(lambda c, p=pending: jnp.any(p(c)), buffer, c)
+    out = jax.vmap(_search_result, in_axes=(axes(mb), 0, 0))(model, s, c)
+    return out, jax.tree_util.tree_map(lambda _: True, out)
+
+
+_search_v = jax.custom_batching.custom_vmap(_search_one)
+_search_v.def_vmap(_search_batch)
+
+
+@jax.custom_jvp
 def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
                  base: jax.Array, tip_force: jax.Array):
     """Largest admissible fraction of the commanded actuation change, and its shape.
@@ -327,8 +549,9 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
     previous layout and is always accepted once converged.
 
     All of it shares one ``while_loop`` of at most ``model.max_iters`` Newton
-    iterations (under ``vmap`` the batch runs until its slowest robot is
-    done). A solve that has not met the tolerance within that returns the
+    iterations. Under ``vmap`` the batch rule ``_search_batch`` runs the
+    robots still iterating after a few iterations in smaller buffers, with
+    the same per-robot result. A solve that has not met the tolerance within that returns the
     previous shape (fraction 0, a stall); only if that fraction itself did
     not converge is the last iterate returned, with ``converged`` False, and
     the next ``solve`` carries on from it.
@@ -345,101 +568,24 @@ def stall_search(model: RobotModel, grid, state: RobotState, entry: jax.Array,
         m) moves r by ~1e-5 N m between two evaluations of the same shape,
         the size of ``tol``.
     """
-    dt = state.theta.dtype
-    prev, cmd = state.solved_actuation, state.actuation
-    fracs = jnp.asarray(_FRACTIONS, dt)
-    last = len(_FRACTIONS) - 1
-    kc = model.contact_stiffness
-    held = jnp.where(state.converged, jnp.max(state.contact_force), 0.0)
-    limit = jnp.maximum(model.force_limit, held)
-    prob = _Problem(model, grid, entry, base, tip_force)
+    return _search_v(model, grid, state, entry, base, tip_force)
 
-    def lay_of(k):
-        return rod.layout(model, _lerp(prev, cmd, fracs[k]))
 
-    def guess(k):
-        # Fraction 0 is the previous layout: start exactly at the previous
-        # shape (moving it would add rounding that can exceed tol).
-        return jnp.where(fracs[k] == 0.0, state.theta, state.theta + fracs[k] * v_pred)
+@stall_search.defjvp
+def _stall_search_jvp(primals, tangents):
+    # The search is a root finder whose derivative ``equilibrium`` supplies
+    # implicitly (``custom_root`` ignores the guess's tangent) and whose
+    # fraction is piecewise constant, so its outputs carry no tangent: the
+    # Newton loop is not differentiated (forward mode used to unroll it).
+    del tangents
+    out = stall_search(*primals)
 
-    # Warm start from the move linearised at the previous shape: along the
-    # move (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt and
-    # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``_predicted_gap``).
-    # Pass 1 uses the contacts of the previous shape; pass 2 also counts as
-    # touching the samples pass 1 sees closing their gap. (Starting the
-    # search at the fraction this predicts to reach the force limit was too
-    # pessimistic: the rod slides along the wall, which the linearisation
-    # misses, and 35-40% of explorer commands stalled at 0.1-0.2 N.)
-    lay_prev = lay_of(last)
+    def zero(x):
+        if jnp.issubdtype(x.dtype, jnp.inexact):
+            return jnp.zeros_like(x)
+        return np.zeros(x.shape, jax.dtypes.float0)
 
-    def at(t):
-        return prob.eval(state.theta, rod.layout(model, _lerp(prev, cmd, t)))
-
-    ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
-
-    def rate(active):
-        h_gn, geo = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
-                              (ev_p.dn, ev_p.dphi), ev_p.w, kc)
-        mat = h_gn + geo + jnp.diag(_MU_MIN * jnp.abs(jnp.diag(h_gn)))
-        v = jnp.linalg.solve(mat, -ev_t.r.reshape(-1)).reshape(state.theta.shape)
-        v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
-        return v, _predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
-
-    touching = ev_p.phi > 0.0
-    _, rise1 = rate(touching)
-    closes = ~touching & (rise1 > 0) & (ev_p.phi + rise1 > 0)
-    v_pred, _ = rate(touching | closes)
-
-    def cond(c):
-        _, _, _, _, total, _, done = c
-        return (total < model.max_iters) & ~done
-
-    def body(c):
-        theta, ev, k, it, total, mu, _ = c
-        lay = lay_of(k)
-        conv, _, fmax = prob.converged(lay, ev)
-        accept = conv & ((fmax <= limit) | (k == last))
-        d = prob.direction(theta, lay, ev, mu)
-        # A trial whose root loads the wall past the limit stalls, and so does
-        # one whose iterate is still far past it after ``trial_iters``
-        # iterations. Slow convergence alone is no stall: early iterates of a
-        # move into the wall overshoot the root's force, and commands that
-        # take 10-25 iterations at 0.1 N of contact are common in the airway.
-        over = (fmax > limit) & (conv | ((it + 1 >= model.trial_iters)
-                                         & (fmax > _EARLY_OVER * limit)))
-        reject = ~accept & (k < last) & over
-        k_next = jnp.where(reject, k + 1, k)
-        lay_next = lay_of(k_next)
-        g = guess(k_next)
-        stepped, ev_s, mu_next = prob.line_search(theta, lay, ev, d, mu, g, lay_next, reject)
-        theta_next = jnp.where(accept, theta, stepped)
-        ev_next = _select(accept, ev, ev_s)
-        lay_n = _select(reject, lay_next, lay)
-        conv_n, _, fmax_n = prob.converged(lay_n, ev_next)
-        k_new = k_next
-        done = conv_n & ((fmax_n <= limit) | (k_new == last))
-        return (theta_next, ev_next, k_new, jnp.where(reject, 0, it + 1),
-                total + (~accept).astype(jnp.int32), mu_next, done)
-
-    lay0 = lay_of(0)  # the whole command first
-    theta0 = guess(0)
-    ev0 = prob.eval(theta0, lay0)
-    conv0, _, fmax0 = prob.converged(lay0, ev0)
-    init = (theta0, ev0, jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.asarray(_MU_START, dt),
-            conv0 & (fmax0 <= limit))
-    theta, ev, k, _, total, _, _ = jax.lax.while_loop(cond, body, init)
-    conv, res, _ = prob.converged(lay_of(k), ev)
-    # Out of budget before the tolerance: keep the previous shape instead (a
-    # stall), so an unconverged iterate (possibly deep in the wall) is never
-    # what the next step starts from. (Carrying such iterates over left 0.6%
-    # of random-action steps unconverged, and 10 of 80 UL5 explorer trials on
-    # the 3 N force exit.)
-    back = ~conv & (k != last)
-    k = jnp.where(back, last, k)
-    theta = jnp.where(back, state.theta, theta)
-    conv = jnp.where(back, state.converged, conv)
-    res = jnp.where(back, state.residual, res)
-    return fracs[k], theta, total, conv, res
+    return out, jax.tree_util.tree_map(zero, out)
 
 
 def equilibrium(model: RobotModel, grid, lay: rod.Layout, theta: jax.Array,

@@ -255,3 +255,52 @@ def test_contact_through_the_field(tube):
     h = 1e-3
     fd = (jax.jit(tip_x)(b + h) - jax.jit(tip_x)(b - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=2e-2, abs=1e-4)
+
+
+def test_batched_search_agrees_with_plain_vmap(tube):
+    """The compacted batch rule of the stall search gives each robot its plain result.
+
+    Eight robots in the tube under random actions, so some need many more
+    Newton iterations than others and the tail runs in buffers of 2 and 1
+    lanes (several per stage), against ``vmap`` of the one-robot search, where
+    every lane runs until the slowest is done. Also under ``jvp`` (the search
+    carries no tangent) and with a batched model (per-env stiffness).
+    """
+    from jaxbroncho.physics import rod, solver
+
+    model = make_model(TINY)
+    s0 = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), s0)
+    f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
+    acts = validate.random_actions(jax.random.PRNGKey(3), (30, 8), p_insert=0.6)
+    for a in acts[:24]:
+        batch = f(model, tube, batch, a, ENTRY, DOWN)
+    batch = jax.vmap(apply_action, in_axes=(None, 0, 0))(model, batch, acts[24])
+    args = (tube, batch, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
+    axes = (None, 0, None, None, None)
+    fast = jax.jit(jax.vmap(solver.stall_search, in_axes=(None,) + axes))(model, *args)
+    plain = jax.jit(jax.vmap(solver._search_one, in_axes=(None,) + axes))(model, *args)
+    # Same fraction, iterations and convergence; shapes to rounding (a lane's
+    # arithmetic can round differently in a batch of another size; the
+    # residual is at the rounding floor, ``tol``).
+    for i in (0, 2, 3):
+        np.testing.assert_array_equal(np.asarray(fast[i]), np.asarray(plain[i]))
+    np.testing.assert_allclose(np.asarray(fast[1]), np.asarray(plain[1]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fast[4]), np.asarray(plain[4]), atol=TINY.tol)
+    its = np.asarray(plain[2])
+    assert its.max() > its.min() + 2  # the batch has a tail to compact
+    # A batched model (per-robot stiffness) and forward mode take the same rule.
+    models = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), model)
+    per = jax.jit(jax.vmap(solver.stall_search, in_axes=(0,) + axes))(models, *args)
+    np.testing.assert_allclose(np.asarray(per[1]), np.asarray(plain[1]), atol=1e-6)
+
+    def search_of(bend):  # (8,) rad: the sheath's xOz bend command of each robot
+        act = batch.actuation.replace(
+            sheath_bend=batch.actuation.sheath_bend.at[:, 0].set(bend))
+        b = batch.replace(actuation=act)
+        return jax.vmap(solver.stall_search, in_axes=(None,) + axes)(model, tube, b, *args[2:])
+
+    bend = batch.actuation.sheath_bend[:, 0]
+    out, tan = jax.jit(lambda x: jax.jvp(search_of, (x,), (jnp.ones_like(x),)))(bend)
+    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(plain[1]), atol=1e-6)
+    assert float(jnp.max(jnp.abs(tan[1]))) == 0.0
