@@ -9,9 +9,10 @@ with W_m = k_c max(phi_m, 0) n_m the wall's penalty force on sample m
 (reversed) and W_tip -= F for an optional dead tip load F. It is solved by
 damped Newton with the exact analytic Jacobian: the bending diagonal, the
 contact term sum_m J_m^T C_m J_m with C_m = dW_m/dp (the stencil's exact
-depth gradient and normal derivative, so not symmetric) assembled in O(N^2)
-from 3x3 suffix sums along the chain, and the geometric stiffness of the
-loads in closed form A_a^T (S_b - tr S_b I) A_b for joints a <= b. A
+depth gradient and normal derivative, so not symmetric) from 3x3 suffix
+sums along the chain, and the geometric stiffness of the loads in closed
+form A_a^T (S_b - tr S_b I) A_b for joints a <= b; both are rank 9 above and
+below the diagonal, so the matrix is two (2N, 9) x (9, 2N) products. A
 Marquardt damping (mu diag, adapted per iteration) handles indefinite
 Jacobians (buckling); the system is solved by LU. Steps are capped per joint
 and taken by a three-point line search: the longest that lowers the total
@@ -26,14 +27,18 @@ the wall beyond ``force_limit`` is cut back to 1/2, 1/4 or none of it, so
 the wall is never loaded beyond the limit and deep penetrations cannot
 build up. The evaluation of
 the accepted line-search point is the next iteration's, so an iteration
-costs one Jacobian and three residual evaluations.
+costs one Jacobian and three residual evaluations. Under ``vmap`` the search
+has its own batch rule (``_search_batch``): after the first iterations only
+the robots still iterating go on, compacted into smaller buffers, so the
+batch no longer pays the slowest robot's iteration count on every lane.
 
 The solution is differentiated implicitly (``jax.lax.custom_root``): the
 tangent solves J dtheta = -dr/dparams with the exact Jacobian of r at the
 accepted actuation, so gradients flow from actuation, material and the wall
 to the shape without unrolling the iterations (the accepted fraction is
-piecewise constant). A non-finite result is rejected: the state keeps its
-last finite shape and actuation and sets ``nonfinite``.
+piecewise constant, and the search's outputs carry no tangent). A
+non-finite result is rejected: the state keeps its last finite shape and
+actuation and sets ``nonfinite``.
 """
 
 from __future__ import annotations
@@ -90,33 +95,61 @@ def _skew_rows(v):
     ], -2)
 
 
-def _chain_gram(upper_l, upper_r, lower_l, lower_r):
-    """(2N, 2N) matrix of a serial chain from per-joint factors.
+def _t(a):
+    return jnp.swapaxes(a, -1, -2)
 
-    Entry ((j,p), (k,q)) is upper_l[j][:, p] . upper_r[k][:, q] for j <= k
-    and lower_l[j][:, p] . lower_r[k][:, q] for j > k (all (N, 6, 2)).
+
+@struct.dataclass
+class _Chain:
+    """dr/dtheta (2N, 2N) of the serial chain from per-joint generators.
+
+    Block (j, k) (2 x 2; joints j, k) is gn[j] + geo[j] for j == k,
+    up_l[j]^T up_r[k] for j < k and lo_l[j]^T lo_r[k] for j > k; the
+    generators are (N, 9, 2): six rows for the contact term, three for the
+    geometric stiffness, so the whole matrix is two (2N, 9) x (9, 2N)
+    products. gn (N, 2, 2) is the diagonal of the bending and contact part
+    (whose diagonal scales the Marquardt damping), geo (N, 2, 2) that of the
+    geometric part.
     """
-    n = upper_l.shape[0]
 
-    def rows(t):
-        return jnp.transpose(t, (0, 2, 1)).reshape(2 * n, 6)
+    gn: jax.Array
+    geo: jax.Array
+    up_l: jax.Array
+    up_r: jax.Array
+    lo_l: jax.Array
+    lo_r: jax.Array
 
-    up = rows(upper_l) @ rows(upper_r).T
-    lo = rows(lower_l) @ rows(lower_r).T
-    ja = jnp.repeat(jnp.arange(n), 2)
-    return jnp.where(ja[:, None] <= ja[None, :], up, lo)
+    def matrix(self):
+        """(2N, 2N) the matrix, row and column (joint, angle)."""
+        n, r = self.up_l.shape[:2]
+
+        def rows(t):  # (N, r, 2) -> (2N, r)
+            return jnp.swapaxes(t, 1, 2).reshape(2 * n, r)
+
+        up = rows(self.up_l) @ rows(self.up_r).T
+        lo = rows(self.lo_l) @ rows(self.lo_r).T
+        blocks = jnp.tile((self.gn + self.geo).reshape(2 * n, 2), (1, n))
+        ja = jnp.repeat(jnp.arange(n), 2)
+        return jnp.where(ja[:, None] < ja[None, :], up,
+                         jnp.where(ja[:, None] > ja[None, :], lo, blocks))
+
+    def damped(self, mu):
+        """(2N, 2N) the matrix plus mu |diag(gn)| on its diagonal (Marquardt)."""
+        dg = jnp.abs(jnp.diagonal(self.gn, axis1=-2, axis2=-1)).reshape(-1)
+        return self.matrix() + jnp.diag(mu * dg)
 
 
-def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc):
-    """Contact (2N, 2N) and geometric-stiffness (2N, 2N) parts of dr/dtheta.
+def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> _Chain:
+    """dr/dtheta as a ``_Chain``: contact (with bending) and geometric stiffness.
 
     The contact part is bending + sum_m J_m^T C_m J_m with J_m = dp_m/dtheta
     and C_m = d(k phi^+ n)/dp = k [phi_m > 0] n_m dphi_m^T + k phi_m^+ dn_m
     (exact for the stencil, so not symmetric). Joint j moves sample m (on
     element e_m >= j) by J_mj = ([x_j]x - [p_m]x) A_j, so block (j, k) only
     needs 3x3 suffix sums, over the elements past b = max(j, k), of C,
-    C [p]x, C^T [p]x and [p]x^T C [p]x: O(N^2), no (M, 2N, 3) tensor. The
-    geometric part is the closed form A_a^T (S_b - tr S_b I) A_b.
+    C [p]x, C^T [p]x and [p]x^T C [p]x: rank-6 generators per joint, no
+    (M, 2N, 3) tensor. The geometric part is the closed form
+    A_a^T (S_b - tr S_b I) A_b for a < b (rank 3), its transpose below.
 
     Args:
       touching: (M,) bool, the samples whose normal stiffness counts
@@ -130,35 +163,32 @@ def _jacobian(lay, kin, touching, phi, normal, dwall, w, kc):
     act = touching.astype(phi.dtype) * kc
     c = (act[:, None, None] * normal[:, :, None] * dphi[:, None, :]
          + (kc * jnp.maximum(phi, 0.0))[:, None, None] * dn)  # (M, 3, 3)
-    ct = jnp.swapaxes(c, -1, -2)
     pm = _skew_rows(kin.samples)
     cp = c @ pm
     s0, s1, s1b, s2 = (_suffix(t.reshape(n, 2, 3, 3).sum(1))
-                       for t in (c, cp, ct @ pm, jnp.swapaxes(pm, -1, -2) @ cp))
-    t = jnp.swapaxes
+                       for t in (c, cp, _t(c) @ pm, _t(pm) @ cp))
     xk = _skew_rows(x)
     lj = xk @ axes
     # j <= k (b = k): A_j^T [X_j^T S0 X_k - X_j^T S1 - S1b^T X_k + S2]_k A_k.
     upper_l = jnp.concatenate([lj, axes], axis=1)
-    upper_r = jnp.concatenate([(s0 @ xk - s1) @ axes, (s2 - t(s1b, -1, -2) @ xk) @ axes], axis=1)
+    upper_r = jnp.concatenate([(s0 @ xk - s1) @ axes, (s2 - _t(s1b) @ xk) @ axes], axis=1)
     # j > k (b = j): the same sum with the S of joint j on the left.
-    lower_l = jnp.concatenate([t(s0, -1, -2) @ lj - s1b @ axes,
-                               t(s2, -1, -2) @ axes - t(s1, -1, -2) @ lj], axis=1)
-    lower_r = jnp.concatenate([lj, axes], axis=1)
-    h_gn = jnp.diag(jnp.repeat(lay.stiffness, 2)) + _chain_gram(upper_l, upper_r,
-                                                                lower_l, lower_r)
+    lower_l = jnp.concatenate([_t(s0) @ lj - s1b @ axes, _t(s2) @ axes - _t(s1) @ lj], axis=1)
+    lower_r = upper_l
+    gn = (lay.stiffness[:, None, None] * jnp.eye(2, dtype=phi.dtype)
+          + _t(upper_l) @ upper_r)
 
-    pw = jnp.einsum("mi,mj->mij", kin.samples, w).reshape(n, 2, 3, 3).sum(1)
+    pw = (kin.samples[:, :, None] * w[:, None, :]).reshape(n, 2, 3, 3).sum(1)
     fw = w.reshape(n, 2, 3).sum(1)
-    s = _suffix(pw) - jnp.einsum("ji,jk->jik", x, _suffix(fw))  # (N, 3, 3)
+    s = _suffix(pw) - x[:, :, None] * _suffix(fw)[:, None, :]  # (N, 3, 3)
     q = s - jnp.trace(s, axis1=1, axis2=2)[:, None, None] * jnp.eye(3, dtype=s.dtype)
-    a2 = jnp.transpose(axes, (1, 0, 2)).reshape(3, 2 * n)  # column (j, p)
-    qa = jnp.transpose(jnp.einsum("bij,bjq->biq", q, axes), (1, 0, 2)).reshape(3, 2 * n)
-    uq = a2.T @ qa  # uq[(a,p), (b,q)] = A_a^T S_b A_b
-    ja = jnp.repeat(jnp.arange(n), 2)
-    geo = jnp.where(ja[:, None] < ja[None, :], uq,
-                    jnp.where(ja[:, None] > ja[None, :], uq.T, 0.5 * (uq + uq.T)))
-    return h_gn, geo
+    qa = q @ axes  # A_a^T Q_b A_b = axes_a^T qa_b
+    geo = 0.5 * (_t(axes) @ qa + _t(qa) @ axes)
+    return _Chain(gn=gn, geo=geo,
+                  up_l=jnp.concatenate([upper_l, axes], axis=1),
+                  up_r=jnp.concatenate([upper_r, qa], axis=1),
+                  lo_l=jnp.concatenate([lower_l, qa], axis=1),
+                  lo_r=jnp.concatenate([lower_r, axes], axis=1))
 
 
 @struct.dataclass
@@ -232,11 +262,9 @@ class _Problem:
     def direction(self, theta, lay, ev, mu):
         """(N, 2) rad: the Levenberg-Marquardt-damped Newton step, capped per joint."""
         model = self.model
-        h_gn, geo = _jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
-                              ev.w, model.contact_stiffness)
-        diag = jnp.abs(jnp.diag(h_gn))
-        mat = h_gn + geo + jnp.diag(mu * diag)
-        d = jnp.linalg.solve(mat, -ev.r.reshape(-1)).reshape(theta.shape)
+        ch = _jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                       ev.w, model.contact_stiffness)
+        d = jnp.linalg.solve(ch.damped(mu), -ev.r.reshape(-1)).reshape(theta.shape)
         d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
         big = jnp.max(jnp.abs(d))
         return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
@@ -381,10 +409,10 @@ def _search_start(model, grid, state, entry, base, tip_force):
     ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
 
     def rate(active):
-        h_gn, geo = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
-                              (ev_p.dn, ev_p.dphi), ev_p.w, kc)
-        mat = h_gn + geo + jnp.diag(_MU_MIN * jnp.abs(jnp.diag(h_gn)))
-        v = jnp.linalg.solve(mat, -ev_t.r.reshape(-1)).reshape(state.theta.shape)
+        ch = _jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
+                       (ev_p.dn, ev_p.dphi), ev_p.w, kc)
+        v = jnp.linalg.solve(ch.damped(_MU_MIN), -ev_t.r.reshape(-1)).reshape(
+            state.theta.shape)
         v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
         return v, _predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
 
@@ -473,7 +501,7 @@ def _search_one(model, grid, state, entry, base, tip_force):
 # Tail compaction under vmap: the whole batch runs the first budget, then the
 # robots still iterating continue in buffers of batch / divisor lanes up to
 # each next budget (the last is ``max_iters``), as many buffers as they fill.
-_TAIL = ((4, 1), (8, 4), (None, 16))  # (total iterations reached, batch divisor)
+_TAIL = ((4, 1), (8, 4), (12, 16), (None, 64))  # (total iterations reached, batch divisor)
 
 
 def _search_batch(axis_size, in_batched, model, grid, state, entry, base, tip_force):

@@ -118,6 +118,35 @@ def test_contact_straight_tube(tube):
     assert float(jnp.max(jnp.linalg.norm(s.nodes[:, :2], axis=1))) < 5e-3
 
 
+def test_jacobian_matches_autodiff(tube):
+    """The analytic chain Jacobian (contact, bending, geometric) is jacfwd of the residual."""
+    from jaxbroncho.physics import rod, solver
+
+    model = make_model(TINY)
+    s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
+    f = jax.jit(step)
+    for a in [0] * 15 + [2] * 6:
+        s = f(model, tube, s, a, ENTRY, DOWN)
+    assert float(contact_force_max(s)) > 0.0
+    prob = solver._Problem(model, tube, ENTRY, rod.base_frame(DOWN), jnp.asarray([1e-3, 0, 0]))
+    lay = rod.layout(model, s.actuation)
+    # At the shape found, with a small tip load on top. (0.01 rad off it the
+    # closed-form geometric part is off by 4e-4 of the largest entry.)
+    theta = s.theta
+
+    def both(theta):
+        ev = prob.eval(theta, lay)
+        ch = solver._jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                              ev.w, model.contact_stiffness)
+        auto = jax.jacfwd(lambda t: prob.eval(t, lay).r)(theta).reshape(ch.matrix().shape)
+        return ch.matrix(), auto, jnp.sum(ev.phi > 0.0)
+
+    mat, auto, touching = jax.jit(both)(theta)
+    assert int(touching) > 0
+    np.testing.assert_allclose(np.asarray(mat), np.asarray(auto),
+                               atol=5e-5 * float(jnp.max(jnp.abs(auto))))
+
+
 def test_contact_around_bend(bent):
     """Inserted past the bend, the rod follows the tube (tip moves towards +x)."""
     model = make_model(TINY)
@@ -280,19 +309,20 @@ def test_batched_search_agrees_with_plain_vmap(tube):
     axes = (None, 0, None, None, None)
     fast = jax.jit(jax.vmap(solver.stall_search, in_axes=(None,) + axes))(model, *args)
     plain = jax.jit(jax.vmap(solver._search_one, in_axes=(None,) + axes))(model, *args)
-    # Same fraction, iterations and convergence; shapes to rounding (a lane's
-    # arithmetic can round differently in a batch of another size; the
-    # residual is at the rounding floor, ``tol``).
-    for i in (0, 2, 3):
+    # Same fraction and convergence; iterations and shapes to rounding (a
+    # lane's arithmetic can round differently in a batch of another size, and
+    # at a tolerance of 1e-5 N m that can cost one more Newton iteration).
+    for i in (0, 3):
         np.testing.assert_array_equal(np.asarray(fast[i]), np.asarray(plain[i]))
-    np.testing.assert_allclose(np.asarray(fast[1]), np.asarray(plain[1]), atol=1e-6)
+    assert int(jnp.max(jnp.abs(fast[2] - plain[2]))) <= 1
+    np.testing.assert_allclose(np.asarray(fast[1]), np.asarray(plain[1]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(fast[4]), np.asarray(plain[4]), atol=TINY.tol)
     its = np.asarray(plain[2])
     assert its.max() > its.min() + 2  # the batch has a tail to compact
     # A batched model (per-robot stiffness) and forward mode take the same rule.
     models = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), model)
     per = jax.jit(jax.vmap(solver.stall_search, in_axes=(0,) + axes))(models, *args)
-    np.testing.assert_allclose(np.asarray(per[1]), np.asarray(plain[1]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(per[1]), np.asarray(plain[1]), atol=1e-5)
 
     def search_of(bend):  # (8,) rad: the sheath's xOz bend command of each robot
         act = batch.actuation.replace(
@@ -302,5 +332,5 @@ def test_batched_search_agrees_with_plain_vmap(tube):
 
     bend = batch.actuation.sheath_bend[:, 0]
     out, tan = jax.jit(lambda x: jax.jvp(search_of, (x,), (jnp.ones_like(x),)))(bend)
-    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(plain[1]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(plain[1]), atol=1e-5)
     assert float(jnp.max(jnp.abs(tan[1]))) == 0.0
