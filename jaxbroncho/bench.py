@@ -21,8 +21,9 @@ def bench_physics(args) -> dict:
     """Vmapped quasi-static steps with contact under random actions, and the MuJoCo peer.
 
     JAX: one jitted ``vmap(step)`` over the batch per env step (warm-started
-    Newton to the residual tolerance, contact against the airway's
-    ``ContactField``), timed over
+    Newton to the residual tolerance, the stall search's batch rule running
+    the robots still iterating in compacted buffers, contact against the
+    airway's ``ContactField``), timed over
     ``--steps`` env steps after a compile step and ``--warmup`` untimed steps
     (so the robots are inside the airway, many of them touching the wall).
     Peer: ``physics.peer``, one catheter on one thread, each env step = one
@@ -80,7 +81,8 @@ def bench_physics(args) -> dict:
         "mean_iterations": float(jnp.mean(states.iterations)),
         "converged_fraction": float(jnp.mean(jnp.stack(conv))),
         "jax_stepping": "jit(vmap(step)) per env step; Newton to tolerance with the "
-                        "actuator stall search, <= max_iters iterations in all; "
+                        "actuator stall search, <= max_iters iterations in all, the "
+                        "unfinished robots compacted after 4, 8 and 12; "
                         "wall from the baked ContactField",
         "peer_stepping": f"1 thread; per action mj_step x {peer['peer_substeps']} (1 ms, "
                          "implicitfast) to rest",
