@@ -502,6 +502,9 @@ def _search_one(model, grid, state, entry, base, tip_force):
 # robots still iterating continue in buffers of batch / divisor lanes up to
 # each next budget (the last is ``max_iters``), as many buffers as they fill.
 _TAIL = ((4, 1), (8, 4), (12, 16), (None, 64))  # (total iterations reached, batch divisor)
+# Smaller batches run the plain vmapped loop: their tail is short, and each
+# stage traces the Newton loop again (compilation 12 -> 32-45 s at batch 1024).
+_COMPACT_MIN_BATCH = 64
 
 
 def _search_batch(axis_size, in_batched, model, grid, state, entry, base, tip_force):
@@ -527,7 +530,8 @@ def _search_batch(axis_size, in_batched, model, grid, state, entry, base, tip_fo
         return jax.vmap(partial(_search_iterate, budget=budget),
                         in_axes=(axes(mb), axes(gb), 0, 0))(model, grid, s, c)
 
-    for budget, div in _TAIL:
+    tail = _TAIL if axis_size >= _COMPACT_MIN_BATCH else ((None, 1),)
+    for budget, div in tail:
         budget = model.max_iters if budget is None else min(budget, model.max_iters)
         size = -(-axis_size // div)
         if size >= axis_size:

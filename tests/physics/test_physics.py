@@ -286,7 +286,7 @@ def test_contact_through_the_field(tube):
     assert float(g) == pytest.approx(float(fd), rel=2e-2, abs=1e-4)
 
 
-def test_batched_search_agrees_with_plain_vmap(tube):
+def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
     """The compacted batch rule of the stall search gives each robot its plain result.
 
     Eight robots in the tube under random actions, so some need many more
@@ -297,6 +297,7 @@ def test_batched_search_agrees_with_plain_vmap(tube):
     """
     from jaxbroncho.physics import rod, solver
 
+    monkeypatch.setattr(solver, "_COMPACT_MIN_BATCH", 8)  # compact this small batch too
     model = make_model(TINY)
     s0 = jax.jit(init_state)(model, tube, ENTRY, DOWN)
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), s0)
@@ -307,7 +308,9 @@ def test_batched_search_agrees_with_plain_vmap(tube):
     batch = jax.vmap(apply_action, in_axes=(None, 0, 0))(model, batch, acts[24])
     args = (tube, batch, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
     axes = (None, 0, None, None, None)
-    fast = jax.jit(jax.vmap(solver.stall_search, in_axes=(None,) + axes))(model, *args)
+    batched = jax.vmap(solver.stall_search, in_axes=(None,) + axes)
+    assert "top_k" in str(jax.make_jaxpr(batched)(model, *args))  # the tail is compacted
+    fast = jax.jit(batched)(model, *args)
     plain = jax.jit(jax.vmap(solver._search_one, in_axes=(None,) + axes))(model, *args)
     # Same fraction and convergence; iterations and shapes to rounding (a
     # lane's arithmetic can round differently in a batch of another size, and
@@ -319,16 +322,15 @@ def test_batched_search_agrees_with_plain_vmap(tube):
     np.testing.assert_allclose(np.asarray(fast[4]), np.asarray(plain[4]), atol=TINY.tol)
     its = np.asarray(plain[2])
     assert its.max() > its.min() + 2  # the batch has a tail to compact
-    # A batched model (per-robot stiffness) and forward mode take the same rule.
+    # A batched model (per-robot stiffness) under forward mode takes the same
+    # rule (one compilation for both).
     models = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), model)
-    per = jax.jit(jax.vmap(solver.stall_search, in_axes=(0,) + axes))(models, *args)
-    np.testing.assert_allclose(np.asarray(per[1]), np.asarray(plain[1]), atol=1e-5)
 
     def search_of(bend):  # (8,) rad: the sheath's xOz bend command of each robot
         act = batch.actuation.replace(
             sheath_bend=batch.actuation.sheath_bend.at[:, 0].set(bend))
         b = batch.replace(actuation=act)
-        return jax.vmap(solver.stall_search, in_axes=(None,) + axes)(model, tube, b, *args[2:])
+        return jax.vmap(solver.stall_search, in_axes=(0,) + axes)(models, tube, b, *args[2:])
 
     bend = batch.actuation.sheath_bend[:, 0]
     out, tan = jax.jit(lambda x: jax.jvp(search_of, (x,), (jnp.ones_like(x),)))(bend)
