@@ -100,8 +100,10 @@ def reward_and_exit(
         ),
     )
     broke = (reason != EXIT_NONE) & (reason != EXIT_SUCCESS)
-    r_b = jnp.where(broke, cfg.break_penalty, 0.0)
-    r_g = jnp.where(success, cfg.goal_reward, 0.0)
+    # Typed like r_d, not weakly typed: reset's zeros are float32, so the
+    # state's types stay those of reset and a jitted step does not recompile.
+    r_b = jnp.where(broke, cfg.break_penalty, 0.0).astype(r_d.dtype)
+    r_g = jnp.where(success, cfg.goal_reward, 0.0).astype(r_d.dtype)
     reward = cfg.w_distance * r_d + cfg.w_angle * r_a + r_b + r_g
     return (
         reward,

@@ -35,6 +35,20 @@ def test_reset_and_step_observations(env, jitted):
     assert float(s2.metrics["episode/tl"]) > 0
 
 
+def test_step_keeps_the_state_types(env):
+    """step's output state has reset's shapes, dtypes and weak types leaf by leaf,
+    so a jitted step is compiled once and the state can be a lax.scan carry."""
+    s0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    s1 = jax.eval_shape(env.step, s0, jnp.int32(0))
+    assert jax.tree_util.tree_structure(s0) == jax.tree_util.tree_structure(s1)
+
+    def avals(s):
+        return [(jax.tree_util.keystr(p), a.shape, a.dtype, a.weak_type)
+                for p, a in jax.tree_util.tree_flatten_with_path(s)[0]]
+
+    assert avals(s1) == avals(s0)
+
+
 def test_brax_wrappers(env):
     wrapped = AutoResetWrapper(EpisodeWrapper(VmapWrapper(env), episode_length=3, action_repeat=1))
     reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
