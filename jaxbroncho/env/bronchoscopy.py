@@ -130,7 +130,7 @@ class BronchoEnv(Env):
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
         model = self.robot_model(stiffness)
         robot = physics.init_state(model, self.contact, self.entry, self.entry_dir)
-        frame = self._frame(model, robot)
+        frame, brightness = self._frame(model, robot)
         zero = jnp.zeros(())
         es = EnvState(
             robot=robot,
@@ -154,7 +154,7 @@ class BronchoEnv(Env):
             obs=self._obs(model, es),
             reward=zero,
             done=zero,
-            metrics=self._metrics(es, robot, zero, jnp.zeros((), bool)),
+            metrics=self._metrics(es, robot, zero, jnp.zeros((), bool), brightness),
             info=info,
         )
 
@@ -171,7 +171,7 @@ class BronchoEnv(Env):
         robot = physics.apply_action(model, es.robot, action)
         robot = physics.solve(model, self.contact, robot, self.entry, self.entry_dir)
         tip, _ = physics.tip_pose(model, robot)
-        frame = self._frame(model, robot)
+        frame, brightness = self._frame(model, robot)
 
         t = self.tasks
         k, path_dist = locate(tip, t.lines[es.task], t.num[es.task], es.k)
@@ -208,7 +208,7 @@ class BronchoEnv(Env):
             obs=self._obs(model, es),
             reward=reward,
             done=done,
-            metrics=self._metrics(es, robot, f_now, robot.converged),
+            metrics=self._metrics(es, robot, f_now, robot.converged, brightness),
             info=info,
         )
 
@@ -251,11 +251,26 @@ class BronchoEnv(Env):
             self.model, rc.sheath_E * stiffness[0], rc.endo_E * stiffness[1], rc
         )
 
-    def _frame(self, model, robot) -> jax.Array:
+    def _frame(self, model, robot) -> tuple[jax.Array, jax.Array]:
+        """The new camera frame from the robot's tip.
+
+        Returns:
+          frame: (H, W, 3) uint8 (non-finite pixels, if any, are black).
+          brightness: () float in [0, 1]: the frame's mean intensity (the
+            metric ``step/brightness``: low while the camera looks down the
+            lumen, high when it faces the wall).
+
+        The mean is also what keeps the step fast on XLA:CPU: with no second
+        use of the float image, XLA fuses all of the shading into the uint8
+        conversion and the frame stack's concatenate and evaluates it once
+        per output byte, unvectorised (1.1 s of a 2.0 s step at batch 1024;
+        docs/env.md). With two uses, the image is materialised once (shading
+        is too expensive to duplicate) and the conversion is a cheap copy.
+        """
         pos, rot = physics.tip_pose(model, robot)
         rgb, _ = render(self.camera, self.field, pos, rot)
-        rgb = jnp.where(jnp.isfinite(rgb), rgb, 0.0)
-        return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+        rgb = jnp.clip(jnp.where(jnp.isfinite(rgb), rgb, 0.0), 0.0, 1.0)
+        return jnp.round(rgb * 255.0).astype(jnp.uint8), jnp.mean(rgb)
 
     def _obs(self, model, es: EnvState) -> dict:
         pts = physics.backbone(model, es.robot, self.config.n_backbone)
@@ -265,12 +280,13 @@ class BronchoEnv(Env):
             "proprio": jnp.where(jnp.isfinite(proprio), proprio, 0.0),
         }
 
-    def _metrics(self, es: EnvState, robot, f_now, converged) -> dict:
+    def _metrics(self, es: EnvState, robot, f_now, converged, brightness) -> dict:
         steps = jnp.maximum(es.steps, 1)
         length = self.tasks.length[es.task]
         return {
             "step/force_max": f_now,
             "step/converged": converged.astype(jnp.float32),
+            "step/brightness": brightness,
             "episode/success": (es.reason == EXIT_SUCCESS).astype(jnp.float32),
             "episode/actions": es.steps.astype(jnp.float32),
             "episode/tl": es.travel / length,

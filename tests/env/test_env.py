@@ -33,6 +33,10 @@ def test_reset_and_step_observations(env, jitted):
     assert np.isfinite(float(s2.reward)) and float(s2.done) == 0.0
     assert int(s2.pipeline_state.steps) == 1
     assert float(s2.metrics["episode/tl"]) > 0
+    # The brightness metric is the new frame's mean intensity.
+    assert float(s2.metrics["step/brightness"]) == pytest.approx(
+        np.asarray(s2.obs["pixels/frames"])[2].mean() / 255.0, abs=2e-3
+    )
 
 
 def test_step_keeps_the_state_types(env):
