@@ -12,6 +12,7 @@ from jaxbroncho.airways.sdf import (
     SDFGrid,
     analytic_distance,
     bake_capsules,
+    combine_grids,
     grid_distance,
     grid_distance_and_gradient,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "TaskSpec",
     "analytic_distance",
     "bake_capsules",
+    "combine_grids",
     "build_airway",
     "get_case",
     "grid_distance",

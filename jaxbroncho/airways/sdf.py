@@ -255,6 +255,88 @@ def grid_distance_and_gradient(grid: SDFGrid, p: jax.Array) -> tuple[jax.Array, 
     return jnp.where(valid, d, grid.far.astype(p.dtype)), jnp.where(valid, g, 0.0)
 
 
+def combine_grids(grids, gap: int = 1) -> tuple[SDFGrid, np.ndarray]:
+    """Lay several anatomies' grids side by side in one grid (numpy, not traced).
+
+    Domain randomisation over anatomies: grid k goes into its own slot along
+    x, ``gap`` empty coarse bricks after the previous one, so every lookup,
+    the physics' contact field and the renderer's field work on the batch of
+    trees unchanged; an environment only has to move anatomy k's geometry
+    (entry, centerlines, targets) by ``shifts[k]``. Each brick keeps its own
+    samples, so values are exactly those of the grid it came from.
+
+    Args:
+      grids: K >= 1 ``SDFGrid`` with the same spacing, far value, band and
+        sample dtype.
+      gap: empty coarse bricks between slots (>= 1: a tube near one slot's
+        edge reads the far value, not the next anatomy).
+    Returns:
+      grid: the combined grid (origin = the first grid's origin).
+      shifts: (K, 3) float64, metres: world point p of anatomy k is at
+        p + shifts[k] in the combined grid (shifts[0] = 0).
+    Raises:
+      ValueError: no grids, a gap < 1, grids that differ in spacing, far,
+        band or dtype (names the field), or more samples than int32 indexes.
+    """
+    grids = list(grids)
+    if not grids:
+        raise ValueError("combine_grids needs at least one grid")
+    if not isinstance(gap, int) or gap < 1:
+        raise ValueError(f"combine_grids gap must be an int >= 1 coarse brick, got {gap!r}")
+    first = grids[0]
+    for k, g in enumerate(grids[1:], 1):
+        for name in ("spacing", "far", "band"):
+            a, b = float(getattr(first, name)), float(getattr(g, name))
+            if not math.isclose(a, b, rel_tol=1e-6):
+                raise ValueError(
+                    f"combine_grids: grid {k} has {name} {b!r}, grid 0 has {a!r}; "
+                    "anatomies must be baked with the same settings"
+                )
+        if g.pool.dtype != first.pool.dtype:
+            raise ValueError(
+                f"combine_grids: grid {k} stores {g.pool.dtype}, grid 0 {first.pool.dtype}"
+            )
+    if len(grids) == 1:
+        return first, np.zeros((1, 3))
+    samples = sum(int(g.pool.size) for g in grids)
+    if samples >= 2**31:
+        raise ValueError(
+            f"combine_grids: {len(grids)} grids hold {samples} samples, over the 2**31 an "
+            "int32 lookup can address; use fewer anatomies or a coarser grid_spacing"
+        )
+    shapes = np.array([g.table.shape for g in grids])
+    size = 2 * float(first.spacing) * BRICK  # one coarse brick, metres
+    starts = np.concatenate([[0], np.cumsum(shapes[:-1, 0] + gap)])
+    table = np.full((starts[-1] + shapes[-1, 0], shapes[:, 1].max(), shapes[:, 2].max()), -1,
+                    np.int32)
+    origin = np.asarray(first.origin, np.float64)
+    pools, subtables, shifts = [], [], []
+    n_bricks = n_refined = 0
+    for g, x0 in zip(grids, starts, strict=True):
+        t = np.asarray(g.table)
+        # Pool ids move by the bricks before this grid; refined entries
+        # (-2 - j) by the refined bricks before it; empty (-1) stays.
+        moved = np.where(t >= 0, t + n_bricks, np.where(t == -1, -1, t - n_refined))
+        nx, ny, nz = t.shape
+        table[x0 : x0 + nx, :ny, :nz] = moved
+        sub = np.asarray(g.subtable)
+        subtables.append(sub + n_bricks)
+        pools.append(np.asarray(g.pool))
+        shifts.append(origin + np.array([x0 * size, 0.0, 0.0]) - np.asarray(g.origin, np.float64))
+        n_bricks += g.num_bricks
+        n_refined += sub.shape[0]
+    grid = SDFGrid(
+        origin=jnp.asarray(origin, first.origin.dtype),
+        spacing=first.spacing,
+        table=jnp.asarray(table),
+        subtable=jnp.asarray(np.concatenate(subtables).astype(np.int32)),
+        pool=jnp.asarray(np.concatenate(pools)),
+        far=first.far,
+        band=first.band,
+    )
+    return grid, np.stack(shifts)
+
+
 # --------------------------------------------------------------------------
 # Baking (numpy, once per airway; not traced)
 # --------------------------------------------------------------------------

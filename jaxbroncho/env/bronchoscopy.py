@@ -24,16 +24,17 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from jaxbroncho import physics
-from jaxbroncho.airways import Airway, build_airway
+from jaxbroncho.airways import Airway, build_airway, combine_grids
 from jaxbroncho.env.config import (
     EXIT_NONE,
     EXIT_NUMERICAL,
     EXIT_SUCCESS,
     EXIT_TIME,
     EnvConfig,
+    anatomy_configs,
 )
 from jaxbroncho.env.reward import locate, reward_and_exit
-from jaxbroncho.env.tasks import TaskTable, target_branches, task_table
+from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
 from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
 
 NUM_ACTIONS = physics.NUM_ACTIONS
@@ -75,10 +76,19 @@ class BronchoEnv(Env):
 
     Args:
       config: the environment's settings.
-      airway: an already built airway (default: ``build_airway(config.case)``).
+      airway: an already built airway (default: ``build_airway(config.case)``);
+        with ``config.anatomies > 1`` the other anatomies are grown from its
+        config and the next seeds.
       robot: robot settings.
       camera: camera settings (default: ``config.image_size`` square,
         ``config.fov_deg``).
+      airways: the anatomies to randomise over, already built (overrides
+        ``airway`` and ``config.anatomies``; baked with the same grid
+        settings).
+
+    With several anatomies they sit side by side in one grid
+    (``airways.combine_grids``): anatomy k's world frame is moved by
+    ``shifts[k]``, and each task row carries its anatomy's insertion pose.
     """
 
     def __init__(
@@ -87,23 +97,37 @@ class BronchoEnv(Env):
         airway: Airway | None = None,
         robot: physics.RobotConfig = physics.RobotConfig(),
         camera: CameraConfig | None = None,
+        airways: list[Airway] | None = None,
     ):
         self.config = config
-        self.airway = airway if airway is not None else build_airway(config.case)
+        if airways is None:
+            first = airway if airway is not None else build_airway(config.case)
+            more = anatomy_configs(first.config, config.anatomies)[1:]
+            airways = [first] + [build_airway(c) for c in more]
+        if not airways:
+            raise ValueError("BronchoEnv needs at least one airway")
+        self.airways = list(airways)
+        self.airway = self.airways[0]
         self.robot_config = robot
         self.model = physics.make_model(robot)
         self.camera = camera or CameraConfig(
             width=config.image_size, height=config.image_size, fov_deg=config.fov_deg
         )
-        self.tasks: TaskTable = task_table(self.airway, target_branches(self.airway, config))
-        self.grid = self.airway.grid
+        self.grid, self.shifts = combine_grids([a.grid for a in self.airways])
+        tables = [
+            task_table(a, target_branches(a, config), shift, k)
+            for k, (a, shift) in enumerate(zip(self.airways, self.shifts, strict=True))
+        ]
+        self.tasks: TaskTable = concat_tables(tables)
+        # Rows are grouped by anatomy: a reset draws an anatomy, then a row.
+        counts = np.array([t.size for t in tables])
+        self._anatomy_first = jnp.asarray(np.cumsum(counts) - counts, jnp.int32)
+        self._anatomy_rows = jnp.asarray(counts, jnp.int32)
         # The physics' own baked wall field (distance and gradient, one read
         # per contact sample; a few seconds to build).
         self.contact = physics.contact_field(self.grid)
         # The renderer's own compact copy of the SDF (cache-friendly, float16).
         self.field = render_grid_from_sdf(self.grid, layout="cells")
-        self.entry = self.airway.entry
-        self.entry_dir = self.airway.entry_dir
 
     # -- the Brax contract ---------------------------------------------------
     @property
@@ -123,13 +147,18 @@ class BronchoEnv(Env):
         return "jaxbroncho"
 
     def reset(self, rng: jax.Array) -> State:
-        """A new episode: robot at its initial insertion, a (drawn) target."""
+        """A new episode: robot at its initial insertion, a (drawn) anatomy and target."""
         k_task, k_stiff = jax.random.split(rng)
-        task = jax.random.randint(k_task, (), 0, self.tasks.size)
+        if len(self.airways) == 1:
+            task = jax.random.randint(k_task, (), 0, self.tasks.size)
+        else:  # an anatomy uniformly, then one of its targets
+            k_anatomy, k_row = jax.random.split(k_task)
+            a = jax.random.randint(k_anatomy, (), 0, len(self.airways))
+            task = self._anatomy_first[a] + jax.random.randint(k_row, (), 0, self._anatomy_rows[a])
         j = self.config.stiffness_jitter
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
         model = self.robot_model(stiffness)
-        robot = physics.init_state(model, self.contact, self.entry, self.entry_dir)
+        robot = physics.init_state(model, self.contact, *self.insertion(task))
         frame, brightness = self._frame(model, robot)
         zero = jnp.zeros(())
         es = EnvState(
@@ -169,7 +198,7 @@ class BronchoEnv(Env):
             action = self.apply_prior(es, action)
         tip_before = physics.tip_pose(model, es.robot)[0]
         robot = physics.apply_action(model, es.robot, action)
-        robot = physics.solve(model, self.contact, robot, self.entry, self.entry_dir)
+        robot = physics.solve(model, self.contact, robot, *self.insertion(es.task))
         tip, _ = physics.tip_pose(model, robot)
         frame, brightness = self._frame(model, robot)
 
@@ -244,6 +273,10 @@ class BronchoEnv(Env):
         base = action % SHEATH_ACTIONS
         return jnp.where(es.k < PRIOR_GENERATION, base, base + SHEATH_ACTIONS)
 
+    def insertion(self, task: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Insertion point (3,) m and unit direction (3,) of a task row's anatomy."""
+        return self.tasks.entry[task], self.tasks.entry_dir[task]
+
     def robot_model(self, stiffness: jax.Array) -> physics.RobotModel:
         """The robot model with Young's moduli scaled by ``stiffness`` (2,) (sheath, endoscope)."""
         rc = self.robot_config
@@ -274,7 +307,7 @@ class BronchoEnv(Env):
 
     def _obs(self, model, es: EnvState) -> dict:
         pts = physics.backbone(model, es.robot, self.config.n_backbone)
-        proprio = ((pts - self.entry) / self.config.proprio_scale).reshape(-1)
+        proprio = ((pts - self.tasks.entry[es.task]) / self.config.proprio_scale).reshape(-1)
         return {
             "pixels/frames": es.frames,
             "proprio": jnp.where(jnp.isfinite(proprio), proprio, 0.0),
@@ -294,6 +327,7 @@ class BronchoEnv(Env):
             "episode/f_mean": es.force_sum / steps,
             "episode/generation": es.k.astype(jnp.float32),
             "episode/exit_reason": es.reason.astype(jnp.float32),
+            "episode/anatomy": self.tasks.anatomy[es.task].astype(jnp.float32),
         }
 
     @staticmethod

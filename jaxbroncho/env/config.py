@@ -9,10 +9,11 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from jaxbroncho.airways.config import CASES, LOBES, MAX_SUPPORTED_GENERATION
+from jaxbroncho.airways.config import CASES, LOBES, MAX_SUPPORTED_GENERATION, AirwayConfig
 from jaxbroncho.airways.tasks import task_spec
 
 RANDOM = "random"
+MAX_ANATOMIES = 16  # each anatomy's grid is ~0.4 GB at the default spacing
 
 # Why an episode ended (``metrics['episode/exit_reason']``).
 EXIT_NONE, EXIT_SUCCESS, EXIT_FORCE, EXIT_ANGLE, EXIT_DISTANCE, EXIT_TIME, EXIT_NUMERICAL = range(7)
@@ -59,6 +60,10 @@ class EnvConfig:
         the other tube is mapped to the same action of the allowed one).
       stiffness_jitter: domain randomisation of both Young's moduli, a factor
         drawn uniformly in [1 - j, 1 + j] at every reset [-].
+      anatomies: domain randomisation of the anatomy: the case's tree and
+        ``anatomies - 1`` more grown with the same settings from the seeds
+        after the case's (``anatomy_configs``); each reset draws one uniformly,
+        then a target in it [1-16; 1 = off].
     """
 
     case: str = "default"
@@ -80,6 +85,7 @@ class EnvConfig:
     proprio_scale: float = 0.1
     prior: bool = False
     stiffness_jitter: float = 0.0
+    anatomies: int = 1
 
     def __post_init__(self):
         if self.case not in CASES:
@@ -120,6 +126,23 @@ class EnvConfig:
             )
         _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
         _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
+        if isinstance(self.anatomies, bool) or not isinstance(self.anatomies, int) or not (
+            1 <= self.anatomies <= MAX_ANATOMIES
+        ):
+            raise ValueError(
+                f"EnvConfig.anatomies = {self.anatomies!r} must be an int in [1, {MAX_ANATOMIES}]"
+            )
 
     def replace(self, **changes) -> EnvConfig:
         return dataclasses.replace(self, **changes)
+
+
+def anatomy_configs(base: AirwayConfig, n: int) -> list[AirwayConfig]:
+    """``base`` and ``n - 1`` anatomies grown from the same settings and the next seeds.
+
+    Named ``<base.name>-seed<seed>`` (the name keys the grid cache).
+    """
+    return [base] + [
+        base.replace(name=f"{base.name}-seed{base.seed + i}", seed=base.seed + i)
+        for i in range(1, n)
+    ]

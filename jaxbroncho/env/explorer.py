@@ -300,7 +300,7 @@ def lookahead_scores(
 
     def score(action):
         robot = physics.solve(model, env.contact, physics.apply_action(model, es.robot, action),
-                              env.entry, env.entry_dir)
+                              *env.insertion(es.task))
         tip, _ = physics.tip_pose(model, robot)
         k, _ = locate(tip, lines, num, es.k)
         _, _, s1, off = _project(lines, num, tip, es.k)

@@ -45,7 +45,13 @@ def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerC
 def run_trials(
     env: BronchoEnv, policy, trials: int, seed: int = 0, record: bool = False, progress: bool = True
 ):
-    """Run ``trials`` episodes to their end; returns (per-trial metrics, trace of trial 0)."""
+    """Run ``trials`` episodes to their end.
+
+    Returns:
+      metrics: per-trial ``state.metrics`` at the end, numpy (trials,) each.
+      trace: with ``record``, trial 0's (tip position (3,), tip rotation
+        (3, 3), robot nodes (n, 3), task row) per step, for ``write_video``.
+    """
     from tqdm import tqdm
 
     def one_step(state, key):  # one environment; vmapped below
@@ -65,7 +71,9 @@ def run_trials(
         if record:
             es = jax.tree.map(lambda x: x[0], state.pipeline_state)
             pos, rot = physics.tip_pose(env.model, es.robot)
-            trace.append((np.asarray(pos), np.asarray(rot), np.asarray(es.robot.nodes)))
+            trace.append(
+                (np.asarray(pos), np.asarray(rot), np.asarray(es.robot.nodes), int(es.task))
+            )
         key, k = jax.random.split(key)
         state, _ = step(state, jax.random.split(k, trials))
         bar.update(1)
@@ -80,7 +88,7 @@ def summarise(metrics: dict) -> dict:
     ok = metrics["episode/success"] > 0
     reasons = metrics["episode/exit_reason"].astype(int)
     pick = (lambda v: float(np.mean(v[ok]))) if ok.any() else (lambda v: None)
-    return {
+    out = {
         "success_rate": float(ok.mean()),
         "mean_actions": pick(metrics["episode/actions"]),
         "tl": pick(metrics["episode/tl"]),
@@ -90,6 +98,12 @@ def summarise(metrics: dict) -> dict:
         "exits": {EXIT_NAMES[i]: int(np.sum(reasons == i)) for i in np.unique(reasons)},
         "trials": int(len(ok)),
     }
+    anatomy = metrics.get("episode/anatomy")
+    if anatomy is not None and np.any(anatomy != 0):
+        out["success_by_anatomy"] = {
+            int(a): float(ok[anatomy == a].mean()) for a in np.unique(anatomy.astype(int))
+        }
+    return out
 
 
 def main(argv=None) -> None:
@@ -100,6 +114,8 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=80)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-actions", type=int, default=500)
+    ap.add_argument("--anatomies", type=int, default=1,
+                    help="domain randomisation: the case and N-1 trees from the next seeds")
     ap.add_argument("--noise", type=float, default=ExplorerConfig.noise, help="explorer noise")
     ap.add_argument("--out", default=None, help="video of trial 0 (.mp4 or .gif)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
@@ -108,7 +124,11 @@ def main(argv=None) -> None:
         raise SystemExit("--trials must be at least 1")
     if args.out and not args.out.lower().endswith((".mp4", ".gif")):
         raise SystemExit(f"--out {args.out!r}: use a .mp4 or .gif file")
-    cfg = EnvConfig(case=args.case, task=args.task, max_actions=args.max_actions)
+    try:
+        cfg = EnvConfig(case=args.case, task=args.task, max_actions=args.max_actions,
+                        anatomies=args.anatomies)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     env = BronchoEnv(cfg)
     policy = make_policy(env, args.policy, ExplorerConfig(noise=args.noise))
     t0 = time.perf_counter()

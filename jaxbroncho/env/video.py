@@ -16,15 +16,16 @@ from jaxbroncho.render import CameraConfig, render
 SIZE = 256
 
 
-def _background(env, size: int):
-    """Frontal picture of the tree and the world-to-pixel map for x-z points."""
+def _background(env, size: int, task: int = 0):
+    """Frontal picture of the task row's tree and the world-to-pixel map for x-z points."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pts = np.asarray(env.airway.tree.points)
-    rad = np.asarray(env.airway.tree.radius)
+    k = int(env.tasks.anatomy[task])
+    pts = np.asarray(env.airways[k].tree.points) + env.shifts[k]
+    rad = np.asarray(env.airways[k].tree.radius)
     lo, hi = pts.reshape(-1, 3).min(0) - 0.01, pts.reshape(-1, 3).max(0) + 0.01
     span = max(hi[0] - lo[0], hi[2] - lo[2])
     cx, cz = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[2] + hi[2])
@@ -37,7 +38,7 @@ def _background(env, size: int):
     fig.patch.set_facecolor("white")
     for i in range(len(pts)):
         ax.plot(pts[i, :, 0], pts[i, :, 2], color="0.75", lw=max(0.3, rad[i, 0] * 400))
-    target = np.asarray(env.tasks.target[0])
+    target = np.asarray(env.tasks.target[task])
     ax.plot(target[0], target[2], marker="*", color="crimson", ms=9)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -53,15 +54,15 @@ def _background(env, size: int):
 
 
 def write_video(env, trace, path: str, fps: int = 15) -> None:
-    """Write ``trace`` (list of (tip pos, tip rot, robot nodes)) as an MP4 or GIF."""
+    """Write ``trace`` (list of (tip pos, tip rot, robot nodes, task row)) as an MP4 or GIF."""
     import imageio.v2 as imageio
     from PIL import Image, ImageDraw
 
     cam = CameraConfig(width=SIZE, height=SIZE, fov_deg=env.camera.fov_deg)
     draw = jax.jit(lambda pos, rot: render(cam, env.grid, pos, rot)[0])
-    bg, to_px = _background(env, SIZE)
+    bg, to_px = _background(env, SIZE, trace[0][3] if trace else 0)
     frames = []
-    for pos, rot, nodes in trace:
+    for pos, rot, nodes, _ in trace:
         view = (np.clip(np.asarray(draw(pos, rot)), 0, 1) * 255).astype(np.uint8)
         side = Image.fromarray(bg.copy())
         pen = ImageDraw.Draw(side)

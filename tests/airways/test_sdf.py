@@ -9,10 +9,12 @@ from jaxbroncho.airways import (
     Capsules,
     analytic_distance,
     bake_capsules,
+    combine_grids,
     grid_distance,
     grid_distance_and_gradient,
 )
 from jaxbroncho.airways.checks import grid_error_samples, grid_max_error
+from jaxbroncho.airways.sdf import BRICK
 
 
 def straight_tube(radius=4e-3, length=40e-3):
@@ -98,3 +100,40 @@ def test_far_outside_reads_far():
     assert float(d) == pytest.approx(float(grid.far))
     _, g = grid_distance_and_gradient(grid, jnp.array([0.05, 0.0, -0.02]))
     assert np.all(np.asarray(g) == 0.0)
+
+
+def test_combined_grids_read_each_anatomy_at_its_shift():
+    """Two anatomies side by side: each reads exactly its own grid, moved by
+    its shift; the gap between them reads far; mismatched grids are refused."""
+    tube = bake_capsules(straight_tube(), spacing=0.5e-3, band=2e-3)
+    bent = Capsules(
+        a=jnp.array([[[0.0, 0.0, 0.0], [0.0, 0.0, -20e-3]]]),
+        b=jnp.array([[[0.0, 0.0, -20e-3], [15e-3, 5e-3, -35e-3]]]),
+        ra=jnp.array([[3e-3, 3e-3]]),
+        rb=jnp.array([[3e-3, 2.5e-3]]),
+        k=jnp.array([1e-3]),
+    )
+    other = bake_capsules(bent, spacing=0.5e-3, band=2e-3)
+    grid, shifts = combine_grids([tube, other])
+    assert shifts.shape == (2, 3) and np.all(shifts[0] == 0) and shifts[1][0] > 0
+    assert grid.num_bricks == tube.num_bricks + other.num_bricks
+    rng = np.random.default_rng(0)
+    look = jax.jit(jax.vmap(lambda g, p: grid_distance_and_gradient(g, p), (None, 0)))
+    for k, (g, caps) in enumerate(((tube, straight_tube()), (other, bent))):
+        ends = np.concatenate([np.asarray(x).reshape(-1, 3) for x in (caps.a, caps.b)])
+        p = rng.uniform(ends.min(0) - 5e-3, ends.max(0) + 5e-3, (2000, 3))
+        d0, g0 = look(g, jnp.asarray(p, jnp.float32))
+        d1, g1 = look(grid, jnp.asarray(p + shifts[k], jnp.float32))
+        assert np.mean(np.asarray(d0) < 0) > 0.05  # some samples in the lumen
+        np.testing.assert_allclose(np.asarray(d1), np.asarray(d0), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), atol=2e-3)
+    # Midway between the slots (in the gap brick row) is far from both.
+    gap_x = tube.bounds[1][0] + 0.5 * 2 * BRICK * 0.5e-3
+    assert float(grid_distance(grid, jnp.array([gap_x, 0.0, -20e-3]))) == pytest.approx(
+        float(grid.far)
+    )
+    finer = bake_capsules(straight_tube(), spacing=0.25e-3, band=2e-3)
+    with pytest.raises(ValueError, match="spacing"):
+        combine_grids([tube, finer])
+    with pytest.raises(ValueError, match="at least one"):
+        combine_grids([])

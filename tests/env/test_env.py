@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
+from jaxbroncho.airways import build_airway
 from jaxbroncho.env import EnvConfig
 from jaxbroncho.env.bronchoscopy import BronchoEnv
-from jaxbroncho.env.config import EXIT_NUMERICAL
+from jaxbroncho.env.config import EXIT_NUMERICAL, anatomy_configs
 from jaxbroncho.env.tasks import target_branches
 
 
@@ -116,6 +117,8 @@ def test_bad_config_values():
         (dict(force_exit=-1.0), "force_exit"),
         (dict(max_actions=0), "max_actions"),
         (dict(image_size=3), "image_size"),
+        (dict(anatomies=0), "anatomies"),
+        (dict(anatomies=2.0), "anatomies"),
     ):
         with pytest.raises(ValueError, match=field):
             EnvConfig(**kw)
@@ -132,3 +135,30 @@ def test_gymnasium_adapter(env):
     assert term.dtype == bool and trunc.dtype == bool and "final_obs" in infos
     with pytest.raises(ValueError, match="actions"):
         venv.step(np.array([0, 12]))
+
+
+def test_anatomy_randomisation(small_airway_env, env):
+    """Two trees side by side: resets draw both, each episode starts at its own
+    (shifted) entry and sees its own walls, and the robot steps in either."""
+    second = build_airway(anatomy_configs(small_airway_env.config, 2)[1])
+    assert second.config.seed == small_airway_env.config.seed + 1
+    both = BronchoEnv(env.config.replace(anatomies=2), airways=[small_airway_env, second],
+                      robot=env.robot_config, camera=env.camera)
+    assert both.shifts.shape == (2, 3) and both.shifts[1][0] > 0.1
+    s = jax.jit(jax.vmap(both.reset))(jax.random.split(jax.random.PRNGKey(3), 8))
+    anatomy = np.asarray(s.metrics["episode/anatomy"]).astype(int)
+    assert set(anatomy) == {0, 1}
+    airways = (small_airway_env, second)
+    base = np.asarray(s.pipeline_state.robot.nodes)[:, 0]
+    for i, k in enumerate(anatomy):
+        np.testing.assert_allclose(base[i], np.asarray(airways[k].entry) + both.shifts[k],
+                                   atol=1e-6)
+    # Backbone coordinates are relative to each episode's own entry.
+    np.testing.assert_allclose(np.asarray(s.obs["proprio"])[:, :3], 0.0, atol=1e-5)
+    assert np.all(np.asarray(s.obs["pixels/frames"]).max(axis=(1, 2, 3, 4)) > 0)
+    one = jax.tree.map(lambda x: x[int(np.argmax(anatomy == 1))], s)
+    out = jax.jit(both.step)(one, jnp.int32(0))  # insert the sheath 3 mm
+    tip0 = np.asarray(one.pipeline_state.robot.nodes[-1])
+    tip1 = np.asarray(out.pipeline_state.robot.nodes[-1])
+    assert np.linalg.norm(tip1 - tip0) == pytest.approx(3e-3, rel=0.1)
+    assert float(out.done) == 0.0 and float(out.pipeline_state.robot.penetration) < 1e-4

@@ -101,7 +101,7 @@ def test_lookahead_weighs_the_simulated_contact_force(env):
     @jax.jit
     def solve(r, a):
         r = physics.apply_action(model, r, a)
-        return physics.solve(model, env.contact, r, env.entry, env.entry_dir)
+        return physics.solve(model, env.contact, r, *env.insertion(es.task))
 
     robot = es.robot
     for _ in range(60):
