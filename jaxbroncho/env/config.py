@@ -13,7 +13,9 @@ from jaxbroncho.airways.config import CASES, LOBES, MAX_SUPPORTED_GENERATION, Ai
 from jaxbroncho.airways.tasks import task_spec
 
 RANDOM = "random"
-MAX_ANATOMIES = 16  # each anatomy's grid is ~0.4 GB at the default spacing
+# Each default-size anatomy adds ~3.7 GB of memory (its SDF grid, the physics'
+# and the renderer's fields): 2 anatomies peaked at 7.7 GB, 1 at 4.0 GB.
+MAX_ANATOMIES = 8
 
 # Why an episode ended (``metrics['episode/exit_reason']``).
 EXIT_NONE, EXIT_SUCCESS, EXIT_FORCE, EXIT_ANGLE, EXIT_DISTANCE, EXIT_TIME, EXIT_NUMERICAL = range(7)
@@ -63,7 +65,7 @@ class EnvConfig:
       anatomies: domain randomisation of the anatomy: the case's tree and
         ``anatomies - 1`` more grown with the same settings from the seeds
         after the case's (``anatomy_configs``); each reset draws one uniformly,
-        then a target in it [1-16; 1 = off].
+        then a target in it [1-8; 1 = off; ~3.7 GB each at the default size].
     """
 
     case: str = "default"
