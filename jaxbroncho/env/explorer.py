@@ -81,9 +81,18 @@ class ExplorerConfig:
     aim point [rad], largest contact force f [N], distance off the path [m]),
     plus ``follow_bonus`` for advancing the sheath over the endoscope where it
     has room and minus ``switch_cost`` for driving the other tube otherwise,
-    and picks the best with Gumbel noise of scale ``temperature``:
-    w_align [1/rad], w_force [1/N], force_soft [N], w_off, w_stall,
-    follow_bonus, switch_cost, temperature [-].
+    plus ``goal_bonus`` if the outcome's tip lies within the environment's
+    success radius of the target (the explorer knows the criterion: near
+    the target the force and stall terms would otherwise keep it from the
+    last partial push that reaches it), and picks the best with Gumbel
+    noise of scale ``temperature``: w_align [1/rad], w_force [1/N],
+    force_soft [N], w_off, w_stall, follow_bonus, switch_cost, goal_bonus,
+    temperature [-].
+    sheath_bend_max: candidates that command a total sheath bend beyond this
+      are ruled out [rad]; off by default (10 rad, above the robot's limit).
+      0.65 raises UL5 and lowers UR5 (docs/env.md): the one-step look-ahead
+      cannot see how the sheath's bend at the hand-over sets up the
+      endoscope's later turns.
     """
 
     lookahead: float = 20e-3
@@ -108,6 +117,8 @@ class ExplorerConfig:
     follow_bonus: float = 0.2
     switch_cost: float = 0.5
     temperature: float = 0.1
+    sheath_bend_max: float = 10.0
+    goal_bonus: float = 5.0
 
     def __post_init__(self):
         for name, lo, hi in (
@@ -133,6 +144,8 @@ class ExplorerConfig:
             ("follow_bonus", 0.0, 1e3),
             ("switch_cost", 0.0, 1e3),
             ("temperature", 0.0, 1e3),
+            ("sheath_bend_max", 0.0, 10.0),
+            ("goal_bonus", 0.0, 1e3),
         ):
             v = getattr(self, name)
             if not lo <= v <= hi:
@@ -265,15 +278,12 @@ def explorer_action(
     return jnp.where(explore, random_action, action).astype(jnp.int32)
 
 
-def lookahead_scores(
-    env: BronchoEnv, es: EnvState, cfg: ExplorerConfig = ExplorerConfig()
-) -> tuple[jax.Array, jax.Array]:
-    """The look-ahead explorer's candidates (8,) int32 and their scores (8,).
+def _candidates(env: BronchoEnv, es: EnvState, cfg: ExplorerConfig):
+    """The look-ahead's candidate actions (8,) int32 and their fixed bonuses (8,).
 
-    The candidates are the six actions of the active tube, inserting the other
-    one (which hands over to the endoscope before generation 3 and lets the
-    sheath follow after) and retracting it; each is simulated
-    (``physics.solve``) and scored as ``ExplorerConfig`` describes.
+    The six actions of the active tube, then inserting and retracting the
+    other one (which hands over to the endoscope before generation 3 and lets
+    the sheath follow after).
     """
     model = env.robot_model(es.stiffness)
     t = env.tasks
@@ -294,27 +304,68 @@ def lookahead_scores(
     )
     other_bonus = jnp.where(follow, cfg.follow_bonus, -cfg.switch_cost)
     bonus = jnp.concatenate([jnp.zeros(SHEATH_ACTIONS), jnp.stack([other_bonus, -cfg.switch_cost])])
+    return candidates, bonus
+
+
+def _outcomes(env: BronchoEnv, es: EnvState, candidates: jax.Array, cfg: ExplorerConfig):
+    """Simulate each candidate (``physics.solve``); per-candidate terms of the score.
+
+    Returns a dict of (C,) arrays: ``progress`` [steps] (advance of the tip's
+    projection on the path over one insertion step), ``misalign`` [rad],
+    ``excess_force`` [N] (largest contact force beyond ``force_soft``),
+    ``off`` [-] (distance off the path beyond the clearance, in clearances),
+    ``stalled`` [0/1].
+    """
+    model = env.robot_model(es.stiffness)
+    t = env.tasks
+    lines, num, radius = t.lines[es.task], t.num[es.task], t.radius[es.task]
+    endo = _endoscope_leads(env, es, cfg)
     tip0, _ = physics.tip_pose(model, es.robot)
     _, _, s0, _ = _project(lines, num, tip0, es.k)
     r_tube = jnp.where(endo, model.r_endo, model.r_sheath)
 
-    def score(action):
-        robot = physics.solve(model, env.contact, physics.apply_action(model, es.robot, action),
-                              *env.insertion(es.task))
+    def one(action):
+        commanded = physics.apply_action(model, es.robot, action)
+        robot = physics.solve(model, env.contact, commanded, *env.insertion(es.task))
         tip, _ = physics.tip_pose(model, robot)
         k, _ = locate(tip, lines, num, es.k)
         _, _, s1, off = _project(lines, num, tip, es.k)
         clearance = jnp.maximum(radius[k] - r_tube, 1e-4)
-        force = jnp.max(robot.contact_force)
-        return (
-            (s1 - s0) / model.step_translation
-            - cfg.w_align * _misalignment(model, robot, lines, num, radius, k, cfg)
-            - cfg.w_force * jnp.maximum(force - cfg.force_soft, 0.0)
-            - cfg.w_off * jnp.maximum(off - clearance, 0.0) / clearance
-            - cfg.w_stall * robot.stalled
-        )
+        return {
+            "progress": (s1 - s0) / model.step_translation,
+            "misalign": _misalignment(model, robot, lines, num, radius, k, cfg),
+            "excess_force": jnp.maximum(jnp.max(robot.contact_force) - cfg.force_soft, 0.0),
+            "off": jnp.maximum(off - clearance, 0.0) / clearance,
+            "stalled": robot.stalled.astype(jnp.float32),
+            "sheath_bend": jnp.sqrt(jnp.sum(commanded.actuation.sheath_bend ** 2)),
+            "reached": (jnp.sqrt(jnp.sum((tip - t.target[es.task]) ** 2))
+                        < env.config.success_radius).astype(jnp.float32),
+        }
 
-    return candidates, jax.vmap(score)(candidates) + bonus
+    return jax.vmap(one)(candidates)
+
+
+def _forward_score(o: dict, cfg: ExplorerConfig) -> jax.Array:
+    return (
+        o["progress"] - cfg.w_align * o["misalign"] - cfg.w_force * o["excess_force"]
+        - cfg.w_off * o["off"] - cfg.w_stall * o["stalled"]
+        - 1e3 * (o["sheath_bend"] > cfg.sheath_bend_max + 1e-6)
+        + cfg.goal_bonus * o["reached"]
+    )
+
+
+def lookahead_scores(
+    env: BronchoEnv, es: EnvState, cfg: ExplorerConfig = ExplorerConfig()
+) -> tuple[jax.Array, jax.Array]:
+    """The look-ahead explorer's candidates (8,) int32 and their scores (8,).
+
+    The candidates are the six actions of the active tube, inserting the other
+    one (which hands over to the endoscope before generation 3 and lets the
+    sheath follow after) and retracting it; each is simulated
+    (``physics.solve``) and scored as ``ExplorerConfig`` describes.
+    """
+    candidates, bonus = _candidates(env, es, cfg)
+    return candidates, _forward_score(_outcomes(env, es, candidates, cfg), cfg) + bonus
 
 
 def lookahead_action(
@@ -327,6 +378,10 @@ def lookahead_action(
     of the active tube instead.
     """
     candidates, scores = lookahead_scores(env, es, cfg)
+    return _pick(candidates, scores, key, cfg)
+
+
+def _pick(candidates, scores, key, cfg: ExplorerConfig) -> jax.Array:
     tube = candidates[0]
     k_gumbel, k_noise, k_act = jax.random.split(key, 3)
     noisy = scores + cfg.temperature * jax.random.gumbel(k_gumbel, scores.shape)

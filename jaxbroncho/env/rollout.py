@@ -117,6 +117,8 @@ def main(argv=None) -> None:
     ap.add_argument("--anatomies", type=int, default=1,
                     help="domain randomisation: the case and N-1 trees from the next seeds")
     ap.add_argument("--noise", type=float, default=ExplorerConfig.noise, help="explorer noise")
+    ap.add_argument("--explorer", default="{}", metavar="JSON",
+                    help='ExplorerConfig fields, e.g. \'{"sheath_bend_max": 0.65}\'')
     ap.add_argument("--out", default=None, help="video of trial 0 (.mp4 or .gif)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = ap.parse_args(argv)
@@ -129,8 +131,15 @@ def main(argv=None) -> None:
                         anatomies=args.anatomies)
     except ValueError as err:
         raise SystemExit(str(err)) from None
+    try:
+        fields = json.loads(args.explorer)
+        if not isinstance(fields, dict):
+            raise ValueError("--explorer must be a JSON object")
+        explorer = ExplorerConfig(**{"noise": args.noise, **fields})
+    except (ValueError, TypeError) as err:
+        raise SystemExit(f"--explorer {args.explorer!r}: {err}") from None
     env = BronchoEnv(cfg)
-    policy = make_policy(env, args.policy, ExplorerConfig(noise=args.noise))
+    policy = make_policy(env, args.policy, explorer)
     t0 = time.perf_counter()
     metrics, trace = run_trials(
         env, policy, args.trials, args.seed, record=bool(args.out), progress=not args.json
@@ -139,6 +148,7 @@ def main(argv=None) -> None:
         "case": args.case,
         "task": args.task,
         "policy": args.policy,
+        **({"explorer": fields} if fields and args.policy != "random" else {}),
         **summarise(metrics),
         "seconds": round(time.perf_counter() - t0, 1),
     }

@@ -119,3 +119,49 @@ def test_lookahead_weighs_the_simulated_contact_force(env):
     forces = {int(a): float(jnp.max(solve(robot, a).contact_force)) for a in candidates}
     assert forces[pick] <= min(forces.values()) + 1e-3
     assert forces[pick] < f_now
+
+
+def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env):
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    # The sideways path of the test above: bending the sheath towards +x wins,
+    # unless the cap rules out any sheath bend past 0.1 rad.
+    t = env.tasks
+    _, nk, npts, _ = t.lines.shape
+    along = jnp.linspace(0.0, 0.1, nk * npts).reshape(1, nk, npts, 1)
+    bent = t.lines[:, :1, :1] + along * jnp.array([1.0, 0.0, 0.0])
+    env2 = type(env).__new__(type(env))
+    env2.__dict__.update(env.__dict__, tasks=t.replace(lines=bent))
+    quiet = dict(noise=0.0, temperature=0.0)
+    key = jax.random.PRNGKey(0)
+    assert int(lookahead_action(env2, es, key, ExplorerConfig(**quiet))) == BENDX_POS
+    capped = ExplorerConfig(sheath_bend_max=0.1, **quiet)
+    candidates, scores = lookahead_scores(env2, es, capped)
+    sheath_bends = np.isin(np.asarray(candidates), [2, 3, 4, 5])
+    assert np.all(np.asarray(scores)[sheath_bends] < -100.0)
+    assert int(lookahead_action(env2, es, jax.random.PRNGKey(0), capped)) not in (2, 3, 4, 5)
+    # A target 9 mm ahead of the tip: an insertion (3 mm) reaches it (7 mm)
+    # and gets the bonus; a bend or a retraction does not.
+    tip, rot = physics.tip_pose(env.model, es.robot)
+    near = t.target.at[:].set(tip + 0.009 * rot[:, 2])
+    env3 = type(env).__new__(type(env))
+    env3.__dict__.update(env.__dict__, tasks=t.replace(target=near))
+    plain = ExplorerConfig(goal_bonus=0.0, **quiet)
+    candidates, s0 = lookahead_scores(env3, es, plain)
+    _, s1 = lookahead_scores(env3, es, ExplorerConfig(goal_bonus=5.0, **quiet))
+    gain = dict(zip(np.asarray(candidates).tolist(), np.asarray(s1 - s0).tolist(), strict=True))
+    assert gain == {a: pytest.approx(5.0 if a in (0, 6) else 0.0, abs=1e-5) for a in range(8)}
+    with pytest.raises(ValueError, match="sheath_bend_max"):
+        ExplorerConfig(sheath_bend_max=-1.0)
+
+
+@pytest.mark.parametrize("bad, says", [
+    ('{"sheath_bend_max": -1}', "sheath_bend_max"),
+    ('{"no_such_field": 1}', "no_such_field"),
+    ("[1, 2]", "JSON object"),
+    ("{not json", "--explorer"),
+])
+def test_rollout_rejects_bad_explorer_settings_before_building_the_env(bad, says):
+    from jaxbroncho.env import rollout
+
+    with pytest.raises(SystemExit, match=says):
+        rollout.main(["--task", "UL5", "--explorer", bad, "--json"])
