@@ -51,8 +51,7 @@ def test_explorer_inserts_when_aligned_and_bends_otherwise(env):
     # Pretend the path turns sharply: the explorer bends the sheath instead.
     t = env.tasks
     bent = t.lines.at[:, 0, 1:].set(t.lines[:, 0, :1] + jnp.array([0.03, 0.0, -0.005]))
-    env2 = type(env).__new__(type(env))
-    env2.__dict__.update(env.__dict__, tasks=t.replace(lines=bent))
+    env2 = _with_tasks(env, lines=bent)
     act = int(explorer_action(env2, es, jax.random.PRNGKey(0), quiet))
     assert act in range(2, 6)
     with pytest.raises(ValueError, match="noise"):
@@ -73,6 +72,20 @@ def test_explorer_retracts_the_tube_that_bears_the_force(env):
     assert int(explorer_action(env, held, jax.random.PRNGKey(0), quiet)) == 6
 
 
+def _sideways(lines):
+    """(T, K, P, 3): a path that runs sideways (+x) from the first path point."""
+    _, nk, npts, _ = lines.shape
+    along = jnp.linspace(0.0, 0.1, nk * npts).reshape(1, nk, npts, 1)
+    return lines[:, :1, :1] + along * jnp.array([1.0, 0.0, 0.0])
+
+
+def _with_tasks(env, **fields):
+    """A shallow copy of ``env`` whose task table has ``fields`` replaced."""
+    copy = type(env).__new__(type(env))
+    copy.__dict__.update(env.__dict__, tasks=env.tasks.replace(**fields))
+    return copy
+
+
 def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env):
     es = env.reset(jax.random.PRNGKey(0)).pipeline_state
     quiet = ExplorerConfig(noise=0.0, temperature=0.0)
@@ -80,12 +93,7 @@ def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env):
     assert int(act(es, jax.random.PRNGKey(0))) == 0  # insert the sheath
     # A path that runs sideways from the entry: no insertion makes progress
     # along it, and a bend of the sheath towards +x lowers the misalignment.
-    t = env.tasks
-    _, nk, npts, _ = t.lines.shape
-    along = jnp.linspace(0.0, 0.1, nk * npts).reshape(1, nk, npts, 1)
-    bent = t.lines[:, :1, :1] + along * jnp.array([1.0, 0.0, 0.0])
-    env2 = type(env).__new__(type(env))
-    env2.__dict__.update(env.__dict__, tasks=t.replace(lines=bent))
+    env2 = _with_tasks(env, lines=_sideways(env.tasks.lines))
     assert int(lookahead_action(env2, es, jax.random.PRNGKey(0), quiet)) == BENDX_POS
     with pytest.raises(ValueError, match="temperature"):
         ExplorerConfig(temperature=-1.0)
@@ -126,11 +134,7 @@ def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env):
     # The sideways path of the test above: bending the sheath towards +x wins,
     # unless the cap rules out any sheath bend past 0.1 rad.
     t = env.tasks
-    _, nk, npts, _ = t.lines.shape
-    along = jnp.linspace(0.0, 0.1, nk * npts).reshape(1, nk, npts, 1)
-    bent = t.lines[:, :1, :1] + along * jnp.array([1.0, 0.0, 0.0])
-    env2 = type(env).__new__(type(env))
-    env2.__dict__.update(env.__dict__, tasks=t.replace(lines=bent))
+    env2 = _with_tasks(env, lines=_sideways(t.lines))
     quiet = dict(noise=0.0, temperature=0.0)
     key = jax.random.PRNGKey(0)
     assert int(lookahead_action(env2, es, key, ExplorerConfig(**quiet))) == BENDX_POS
@@ -143,8 +147,7 @@ def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env):
     # and gets the bonus; a bend or a retraction does not.
     tip, rot = physics.tip_pose(env.model, es.robot)
     near = t.target.at[:].set(tip + 0.009 * rot[:, 2])
-    env3 = type(env).__new__(type(env))
-    env3.__dict__.update(env.__dict__, tasks=t.replace(target=near))
+    env3 = _with_tasks(env, target=near)
     plain = ExplorerConfig(goal_bonus=0.0, **quiet)
     candidates, s0 = lookahead_scores(env3, es, plain)
     _, s1 = lookahead_scores(env3, es, ExplorerConfig(goal_bonus=5.0, **quiet))
