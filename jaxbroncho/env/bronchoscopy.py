@@ -57,6 +57,8 @@ class EnvState:
       force_sum: () float, N: sum over steps of the per-step largest force.
       reason: () int32: exit reason once done (``config.EXIT_NAMES``).
       stiffness: (2,) float: Young's modulus factors (sheath, endoscope).
+      last_action: () int32: the action of the last step, after the prior
+        (-1 on reset).
     """
 
     robot: physics.RobotState
@@ -69,6 +71,7 @@ class EnvState:
     force_sum: jax.Array
     reason: jax.Array
     stiffness: jax.Array
+    last_action: jax.Array
 
 
 class BronchoEnv(Env):
@@ -172,6 +175,7 @@ class BronchoEnv(Env):
             force_sum=zero,
             reason=jnp.asarray(EXIT_NONE, jnp.int32),
             stiffness=stiffness,
+            last_action=jnp.asarray(-1, jnp.int32),
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -229,6 +233,7 @@ class BronchoEnv(Env):
             force_max=jnp.maximum(es.force_max, f_now),
             force_sum=es.force_sum + f_now,
             reason=reason,
+            last_action=action.astype(jnp.int32),
         )
         info = dict(state.info)
         info.update(truncation=truncation, action_clipped=clipped.astype(jnp.float32), terms=terms)

@@ -8,8 +8,10 @@ solved in this simulator. Two of them:
   below would drive, plus inserting and retracting the other tube) with the physics, and
   takes the one whose outcome scores best: progress of the tip along the
   reference path, minus its misalignment with the path ahead, contact force
-  beyond a soft level, distance off the path and a stall. Eight solves per
-  step; it finds the bend that lets a tight tube slide on, which the
+  beyond a soft level, distance off the path and a stall, with a sheath-bend
+  cap, a cost for a sheath bent in both planes and one for undoing the last
+  bend, and a bonus for reaching the target. Eight solves per step; it
+  finds the bend that lets a tight tube slide on, which the
   heuristic cannot see (in a 5th-generation branch an endoscope bent 0.2 rad
   too far stalls at the wall, one bent less slides 10 mm further).
 * ``explorer_action`` (``--policy heuristic``): geometry only, one solve per
@@ -84,15 +86,23 @@ class ExplorerConfig:
     plus ``goal_bonus`` if the outcome's tip lies within the environment's
     success radius of the target (the explorer knows the criterion: near
     the target the force and stall terms would otherwise keep it from the
-    last partial push that reaches it), and picks the best with Gumbel
+    last partial push that reaches it), minus ``w_sheath_planar`` times the
+    sheath's bend in its lesser plane in steps of bend and ``w_reverse`` for
+    the bend that undoes the last action, and picks the best with Gumbel
     noise of scale ``temperature``: w_align [1/rad], w_force [1/N],
     force_soft [N], w_off, w_stall, follow_bonus, switch_cost, goal_bonus,
-    temperature [-].
+    w_sheath_planar, w_reverse, temperature [-].
     sheath_bend_max: candidates that command a total sheath bend beyond this
-      are ruled out [rad]; off by default (10 rad, above the robot's limit).
-      0.65 raises UL5 and lowers UR5 (docs/env.md): the one-step look-ahead
-      cannot see how the sheath's bend at the hand-over sets up the
-      endoscope's later turns.
+      are ruled out [rad] (10 turns it off). The one-step look-ahead cannot
+      see how the sheath's bend at the hand-over sets up the endoscope's
+      later turns: on UL5 a sheath bent 0.8 rad sends the endoscope into the
+      wall two junctions on (docs/env.md).
+    w_sheath_planar: cost of a sheath bent in both planes, per step of bend
+      (``step_bend``) in the lesser one [-]: on UL5 a sheath bent 0.2 rad out
+      of its plane at the hand-over failed in every trial.
+    w_reverse: cost of the bend that undoes the last action (the same tube
+      and plane, the opposite sign) [-]: without it the look-ahead falls into
+      two-step cycles where each of two shapes prefers the other.
     """
 
     lookahead: float = 20e-3
@@ -117,8 +127,10 @@ class ExplorerConfig:
     follow_bonus: float = 0.2
     switch_cost: float = 0.5
     temperature: float = 0.1
-    sheath_bend_max: float = 10.0
+    sheath_bend_max: float = 0.65
     goal_bonus: float = 5.0
+    w_sheath_planar: float = 2.0
+    w_reverse: float = 1.0
 
     def __post_init__(self):
         for name, lo, hi in (
@@ -146,6 +158,8 @@ class ExplorerConfig:
             ("temperature", 0.0, 1e3),
             ("sheath_bend_max", 0.0, 10.0),
             ("goal_bonus", 0.0, 1e3),
+            ("w_sheath_planar", 0.0, 1e3),
+            ("w_reverse", 0.0, 1e3),
         ):
             v = getattr(self, name)
             if not lo <= v <= hi:
@@ -304,6 +318,12 @@ def _candidates(env: BronchoEnv, es: EnvState, cfg: ExplorerConfig):
     )
     other_bonus = jnp.where(follow, cfg.follow_bonus, -cfg.switch_cost)
     bonus = jnp.concatenate([jnp.zeros(SHEATH_ACTIONS), jnp.stack([other_bonus, -cfg.switch_cost])])
+    # Undoing the last bend (same tube and plane, opposite sign) is what a
+    # greedy one-step look-ahead does when two shapes each prefer the other.
+    last = es.last_action
+    last_bend = (last >= 0) & (last % SHEATH_ACTIONS >= BENDX_POS)
+    undo = last + jnp.where(last % 2 == 0, 1, -1)
+    bonus = bonus - cfg.w_reverse * (last_bend & (candidates == undo))
     return candidates, bonus
 
 
@@ -338,6 +358,7 @@ def _outcomes(env: BronchoEnv, es: EnvState, candidates: jax.Array, cfg: Explore
             "off": jnp.maximum(off - clearance, 0.0) / clearance,
             "stalled": robot.stalled.astype(jnp.float32),
             "sheath_bend": jnp.sqrt(jnp.sum(commanded.actuation.sheath_bend ** 2)),
+            "sheath_nonplanar": jnp.min(jnp.abs(commanded.actuation.sheath_bend)) / model.step_bend,
             "reached": (jnp.sqrt(jnp.sum((tip - t.target[es.task]) ** 2))
                         < env.config.success_radius).astype(jnp.float32),
         }
@@ -350,6 +371,7 @@ def _forward_score(o: dict, cfg: ExplorerConfig) -> jax.Array:
         o["progress"] - cfg.w_align * o["misalign"] - cfg.w_force * o["excess_force"]
         - cfg.w_off * o["off"] - cfg.w_stall * o["stalled"]
         - 1e3 * (o["sheath_bend"] > cfg.sheath_bend_max + 1e-6)
+        - cfg.w_sheath_planar * o["sheath_nonplanar"]
         + cfg.goal_bonus * o["reached"]
     )
 

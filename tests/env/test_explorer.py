@@ -8,6 +8,7 @@ import pytest
 from jaxbroncho import physics
 from jaxbroncho.env.explorer import (
     BENDX_POS,
+    BENDY_NEG,
     BENDY_POS,
     ExplorerConfig,
     aim_point,
@@ -155,6 +156,34 @@ def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env):
     assert gain == {a: pytest.approx(5.0 if a in (0, 6) else 0.0, abs=1e-5) for a in range(8)}
     with pytest.raises(ValueError, match="sheath_bend_max"):
         ExplorerConfig(sheath_bend_max=-1.0)
+
+
+def test_lookahead_does_not_undo_the_last_bend_and_keeps_the_sheath_in_one_plane(env):
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    assert int(es.last_action) == -1
+    assert int(env.step(env.reset(jax.random.PRNGKey(0)), jnp.int32(BENDX_POS))
+               .pipeline_state.last_action) == BENDX_POS
+    quiet = dict(noise=0.0, temperature=0.0)
+
+    off = dict(w_reverse=0.0, w_sheath_planar=0.0)
+
+    def gain(state, **weights):
+        candidates, s0 = lookahead_scores(env, state, ExplorerConfig(**off, **quiet))
+        _, s1 = lookahead_scores(env, state, ExplorerConfig(**{**off, **weights}, **quiet))
+        return dict(zip(np.asarray(candidates).tolist(), np.asarray(s1 - s0).tolist(), strict=True))
+
+    def expect(costs):
+        return {a: pytest.approx(-costs.get(a, 0.0), abs=1e-5) for a in range(8)}
+
+    # Only the bend that undoes the last one (same tube and plane) pays.
+    assert gain(es.replace(last_action=jnp.int32(BENDX_POS)), w_reverse=1.5) == expect({3: 1.5})
+    assert gain(es.replace(last_action=jnp.int32(BENDY_NEG)), w_reverse=1.5) == expect({4: 1.5})
+    for last in (-1, 0, 1, 8):  # none yet, insert, retract, the other tube's bend
+        assert gain(es.replace(last_action=jnp.int32(last)), w_reverse=1.5) == expect({})
+    # A sheath bent 0.2 rad in xOz: bending it in yOz too costs one step's bend.
+    act = es.robot.actuation.replace(sheath_bend=jnp.array([0.2, 0.0], jnp.float32))
+    bent = es.replace(robot=es.robot.replace(actuation=act))
+    assert gain(bent, w_sheath_planar=2.0) == expect({4: 2.0, 5: 2.0})
 
 
 @pytest.mark.parametrize("bad, says", [
