@@ -98,8 +98,8 @@ class ExplorerConfig:
       later turns: on UL5 a sheath bent 0.8 rad sends the endoscope into the
       wall two junctions on (docs/env.md).
     w_sheath_planar: cost of a sheath bent in both planes, per step of bend
-      (``step_bend``) in the lesser one [-]: on UL5 a sheath bent 0.2 rad out
-      of its plane at the hand-over failed in every trial.
+      (``step_bend``) in the lesser one [-]: on UL5, under the cap, a sheath
+      bent (0.6, 0.2) rad at the hand-over failed in 10 trials of 10.
     w_reverse: cost of the bend that undoes the last action (the same tube
       and plane, the opposite sign) [-]: without it the look-ahead falls into
       two-step cycles where each of two shapes prefers the other.
@@ -334,7 +334,8 @@ def _outcomes(env: BronchoEnv, es: EnvState, candidates: jax.Array, cfg: Explore
     projection on the path over one insertion step), ``misalign`` [rad],
     ``excess_force`` [N] (largest contact force beyond ``force_soft``),
     ``off`` [-] (distance off the path beyond the clearance, in clearances),
-    ``stalled`` [0/1].
+    ``stalled`` [0/1], ``sheath_bend`` [rad] (the commanded total),
+    ``sheath_nonplanar`` [steps of bend] (its lesser plane), ``reached`` [0/1].
     """
     model = env.robot_model(es.stiffness)
     t = env.tasks
