@@ -29,6 +29,7 @@ from jaxbroncho.env.explorer import (
 )
 
 POLICIES = ("explorer", "heuristic", "random")
+REPLAN_DEFAULT = 4  # continuations per failed explorer episode on the command line
 
 
 def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerConfig()):
@@ -42,31 +43,39 @@ def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerC
     raise ValueError(f"unknown policy {name!r}; use one of {', '.join(POLICIES)}")
 
 
-def run_trials(
-    env: BronchoEnv, policy, trials: int, seed: int = 0, record: bool = False, progress: bool = True
-):
-    """Run ``trials`` episodes to their end.
-
-    Returns:
-      metrics: per-trial ``state.metrics`` at the end, numpy (trials,) each.
-      trace: with ``record``, trial 0's (tip position (3,), tip rotation
-        (3, 3), robot nodes (n, 3), task row) per step, for ``write_video``.
-    """
-    from tqdm import tqdm
-
+def _step_fn(env: BronchoEnv, policy):
     def one_step(state, key):  # one environment; vmapped below
         action = policy(state.pipeline_state, key)
         nxt = env.step(state, action)
         done = state.done > 0  # finished episodes stay as they ended
         return jax.tree.map(lambda a, b: jnp.where(done, a, b), state, nxt), action
 
-    reset = jax.jit(jax.vmap(env.reset))
-    step = jax.jit(jax.vmap(one_step))
-    key = jax.random.PRNGKey(seed)
-    key, k_reset = jax.random.split(key)
-    state = reset(jax.random.split(k_reset, trials))
+    return jax.jit(jax.vmap(one_step))
+
+
+@jax.jit
+def _where_episode(hit, a, b):
+    """Per episode (leading axis), the pytree ``a`` where ``hit`` (n,) bool, else ``b``."""
+    return jax.tree.map(lambda x, y: jnp.where(hit.reshape((-1,) + (1,) * (x.ndim - 1)), x, y),
+                        a, b)
+
+
+def _run(env, step, state, key, record=False, progress=True, branch_generation=None,
+         desc="rollout"):
+    """Step a batch of episodes until all are done or ``max_actions`` steps.
+
+    Returns (final state, branch state, trace). The branch state holds, per
+    episode, the state before the first step taken with the tip in
+    generation ``branch_generation`` or deeper (the reset state where the
+    tip never got there, or when ``branch_generation`` is None).
+    """
+    from tqdm import tqdm
+
+    n = state.done.shape[0]
+    branch = state
+    taken = jnp.zeros(n, bool)
     trace = []
-    bar = tqdm(total=env.config.max_actions, desc="rollout", disable=not progress, leave=False)
+    bar = tqdm(total=env.config.max_actions, desc=desc, disable=not progress, leave=False)
     for _ in range(env.config.max_actions):
         if record:
             es = jax.tree.map(lambda x: x[0], state.pipeline_state)
@@ -74,13 +83,73 @@ def run_trials(
             trace.append(
                 (np.asarray(pos), np.asarray(rot), np.asarray(es.robot.nodes), int(es.task))
             )
+        if branch_generation is not None:
+            hit = (state.pipeline_state.k >= branch_generation) & ~taken & (state.done == 0)
+            branch = _where_episode(hit, state, branch)
+            taken = taken | hit
         key, k = jax.random.split(key)
-        state, _ = step(state, jax.random.split(k, trials))
+        state, _ = step(state, jax.random.split(k, n))
         bar.update(1)
         if bool(jnp.all(state.done > 0)):
             break
     bar.close()
-    metrics = {k: np.asarray(v) for k, v in state.metrics.items()}
+    return state, branch, trace
+
+
+def run_trials(
+    env: BronchoEnv, policy, trials: int, seed: int = 0, record: bool = False,
+    progress: bool = True, replan: int = 0, replan_generation: int = 3,
+):
+    """Run ``trials`` episodes to their end.
+
+    With ``replan`` > 0 the explorer replans the episodes that failed: from
+    each one's state before its first step in generation
+    ``replan_generation`` (by default where the convenience prior hands over
+    to the endoscope; the reset state if it never got there) it simulates
+    ``replan`` continuations with fresh noise, and the episode becomes its
+    first part followed by the first continuation that reaches the target
+    (kept as it was if none does). The physics is deterministic, so the
+    episode reported is one that the actions taken produce from the reset;
+    the action budget counts the whole episode.
+
+    Returns:
+      metrics: per-trial ``state.metrics`` at the end, numpy (trials,) each;
+        with ``replan``, also ``episode/replanned`` (1 where the episode is a
+        replanned one).
+      trace: with ``record``, trial 0's (tip position (3,), tip rotation
+        (3, 3), robot nodes (n, 3), task row) per step, for ``write_video``
+        (the first attempt, also where trial 0 was replanned).
+    """
+    if replan < 0:
+        raise ValueError(f"replan = {replan}: use 0 (off) or a number of continuations")
+    if not 0 <= replan_generation <= 32:
+        raise ValueError(f"replan_generation = {replan_generation}: use a generation in [0, 32]")
+    reset = jax.jit(jax.vmap(env.reset))
+    step = _step_fn(env, policy)
+    key = jax.random.PRNGKey(seed)
+    key, k_reset = jax.random.split(key)
+    k_replan = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    state = reset(jax.random.split(k_reset, trials))
+    state, branch, trace = _run(env, step, state, key, record, progress,
+                                replan_generation if replan else None)
+    metrics = {k: np.array(v) for k, v in state.metrics.items()}
+    if not replan:
+        return metrics, trace
+    metrics["episode/replanned"] = np.zeros(trials, np.float32)
+    failed = np.flatnonzero(metrics["episode/success"] <= 0)
+    if failed.size == 0:
+        return metrics, trace
+    # replan continuations of each failed episode, side by side in one batch.
+    idx = jnp.asarray(np.repeat(failed, replan))
+    start = jax.tree.map(lambda x: x[idx], branch)
+    end, _, _ = _run(env, step, start, k_replan, progress=progress, desc="replan")
+    ok = np.asarray(end.metrics["episode/success"] > 0).reshape(failed.size, replan)
+    for i, trial in enumerate(failed):
+        if ok[i].any():
+            j = i * replan + int(np.argmax(ok[i]))
+            for name, v in end.metrics.items():
+                metrics[name][trial] = np.asarray(v[j])
+            metrics["episode/replanned"][trial] = 1.0
     return metrics, trace
 
 
@@ -98,6 +167,8 @@ def summarise(metrics: dict) -> dict:
         "exits": {EXIT_NAMES[i]: int(np.sum(reasons == i)) for i in np.unique(reasons)},
         "trials": int(len(ok)),
     }
+    if "episode/replanned" in metrics:
+        out["replanned"] = int(np.sum(metrics["episode/replanned"] > 0))
     anatomy = metrics.get("episode/anatomy")
     if anatomy is not None and np.any(anatomy != 0):
         out["success_by_anatomy"] = {
@@ -119,11 +190,22 @@ def main(argv=None) -> None:
     ap.add_argument("--noise", type=float, default=ExplorerConfig.noise, help="explorer noise")
     ap.add_argument("--explorer", default="{}", metavar="JSON",
                     help='ExplorerConfig fields, e.g. \'{"sheath_bend_max": 0.65}\'')
+    ap.add_argument("--replan", type=int, default=None, metavar="K",
+                    help="replan each failed episode with K continuations from generation "
+                         f"--replan-generation (0: off; default {REPLAN_DEFAULT} for the "
+                         "explorer, 0 for the other policies)")
+    ap.add_argument("--replan-generation", type=int, default=3, metavar="G")
     ap.add_argument("--out", default=None, help="video of trial 0 (.mp4 or .gif)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = ap.parse_args(argv)
     if args.trials < 1:
         raise SystemExit("--trials must be at least 1")
+    if args.replan is None:
+        args.replan = REPLAN_DEFAULT if args.policy == "explorer" else 0
+    if args.replan < 0:
+        raise SystemExit(f"--replan {args.replan}: use 0 (off) or a positive count")
+    if not 0 <= args.replan_generation <= 32:
+        raise SystemExit(f"--replan-generation {args.replan_generation}: use 0 (the reset) to 32")
     if args.out and not args.out.lower().endswith((".mp4", ".gif")):
         raise SystemExit(f"--out {args.out!r}: use a .mp4 or .gif file")
     try:
@@ -142,13 +224,16 @@ def main(argv=None) -> None:
     policy = make_policy(env, args.policy, explorer)
     t0 = time.perf_counter()
     metrics, trace = run_trials(
-        env, policy, args.trials, args.seed, record=bool(args.out), progress=not args.json
+        env, policy, args.trials, args.seed, record=bool(args.out), progress=not args.json,
+        replan=args.replan, replan_generation=args.replan_generation,
     )
     out = {
         "case": args.case,
         "task": args.task,
         "policy": args.policy,
         **({"explorer": fields} if fields and args.policy != "random" else {}),
+        **({"replan": args.replan, "replan_generation": args.replan_generation}
+           if args.replan else {}),
         **summarise(metrics),
         "seconds": round(time.perf_counter() - t0, 1),
     }

@@ -1,0 +1,55 @@
+"""The rollout driver: replanning failed episodes from a branch state."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbroncho import physics
+from jaxbroncho.env import BronchoEnv, EnvConfig, rollout
+from jaxbroncho.env.explorer import INSERT, RETRACT
+
+
+def _coin_policy(es, key):
+    """Insert or retract the sheath on a coin flip: a random walk down the trachea."""
+    del es
+    return jnp.where(jax.random.uniform(key) < 0.5, INSERT, RETRACT).astype(jnp.int32)
+
+
+@pytest.fixture(scope="module")
+def walk_env(env):
+    # The target counts as reached three net insertions (9 mm) down the
+    # trachea, so whether a 12-action walk gets there depends on its coins.
+    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    tip, _ = physics.tip_pose(env.model, es.robot)
+    dist = float(jnp.linalg.norm(tip - env.tasks.target[0]))
+    cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=12,
+                    success_radius=dist - 8e-3)
+    return BronchoEnv(cfg, airway=env.airway, robot=env.robot_config, camera=env.camera)
+
+
+def test_replanning_keeps_first_attempts_and_recovers_failed_ones(walk_env):
+    plain, _ = rollout.run_trials(walk_env, _coin_policy, 8, seed=3, progress=False)
+    again, _ = rollout.run_trials(walk_env, _coin_policy, 8, seed=3, progress=False,
+                                  replan=3, replan_generation=0)
+    first_ok = plain["episode/success"] > 0
+    assert 0 < first_ok.sum() < 8  # the walk reaches the target only sometimes
+    replanned = again["episode/replanned"] > 0
+    assert replanned.sum() >= 1
+    # Replanned episodes are failed first attempts that now reach the target
+    # within the action budget; the rest are exactly the first attempts.
+    assert not np.any(replanned & first_ok)
+    assert np.all(again["episode/success"][replanned] > 0)
+    assert np.all(again["episode/actions"][replanned] <= walk_env.config.max_actions)
+    for name, v in plain.items():
+        np.testing.assert_array_equal(again[name][~replanned], v[~replanned], err_msg=name)
+    summary = rollout.summarise(again)
+    assert summary["replanned"] == int(replanned.sum())
+    assert summary["success_rate"] == pytest.approx((first_ok | replanned).mean())
+
+
+def test_rollout_rejects_a_bad_replan_count_before_building_the_env():
+    with pytest.raises(SystemExit, match="--replan"):
+        rollout.main(["--task", "UL5", "--replan", "-1", "--json"])
+    with pytest.raises(SystemExit, match="--replan-generation"):
+        rollout.main(["--task", "UL5", "--replan", "2", "--replan-generation", "-1", "--json"])
