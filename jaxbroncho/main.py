@@ -2,8 +2,9 @@
 
 What ``bash scripts/run.sh`` runs. It grows the default anatomy and writes its
 picture, mesh and morphometry report under ``out/``, then drives the robot
-towards the UL5 target with the scripted explorer and writes a video and the
-paper's metrics. Training joins this job when the agents land; the command
+towards the UL5 target with the scripted explorer (replanning failed trials
+from the hand-over, ``--replan``) and writes a video of the first attempt of
+trial 0 and the paper's metrics. Training joins this job when the agents land; the command
 stays the same.
 """
 
@@ -19,10 +20,14 @@ def main(argv=None) -> None:
     ap.add_argument("--case", default="default", help="airway case")
     ap.add_argument("--task", default="UL5", help="navigation task of the rollout")
     ap.add_argument("--trials", type=int, default=4, help="explorer trials")
+    ap.add_argument("--replan", type=int, default=4, metavar="K",
+                    help="continuations the explorer simulates per failed trial (0: off)")
     ap.add_argument("--out", default="out", help="output folder")
     args = ap.parse_args(argv)
     if args.trials < 1:
         raise SystemExit("--trials must be at least 1")
+    if args.replan < 0:
+        raise SystemExit(f"--replan {args.replan}: use 0 (off) or a positive count")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -49,8 +54,10 @@ def main(argv=None) -> None:
     print(f"[2/2] environment: the scripted explorer on {args.task}, {args.trials} trials "
           "(compiles first, a minute or two)")
     env = BronchoEnv(EnvConfig(case=args.case, task=args.task), airway=airway)
-    metrics, trace = run_trials(env, make_policy(env, "explorer"), args.trials, record=True)
-    summary = {"case": args.case, "task": args.task, "policy": "explorer", **summarise(metrics)}
+    metrics, trace = run_trials(env, make_policy(env, "explorer"), args.trials, record=True,
+                                replan=args.replan)
+    summary = {"case": args.case, "task": args.task, "policy": "explorer",
+               "replan": args.replan, **summarise(metrics)}
     video = out / f"{args.task.lower().replace(':', '_')}.gif"
     write_video(env, trace, str(video))
     (out / "rollout.json").write_text(json.dumps(summary, indent=1))

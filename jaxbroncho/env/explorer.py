@@ -26,6 +26,10 @@ instead. It follows the paper's convenience prior (sheath before generation
 early when the wall holds the sheath back; the sheath follows a far-extended
 endoscope while its branch has room.
 
+Both act one step at a time; ``rollout.run_trials(..., replan=K)`` adds
+planning over whole episodes on top: failed episodes are simulated again
+from the hand-over with fresh noise (``--replan`` in the rollout command).
+
 Bending kinematics: a positive bend in a tube's xOz plane turns the tip
 direction towards the tip frame's +x axis, one in yOz towards +y (checked in
 tests/env/test_explorer.py); the policy bends against the larger component

@@ -6,6 +6,16 @@ rate, mean actions (successful trials), TL (tip path over reference path
 length, successful trials), F max and F mean (newtons). ``--out ul5.mp4``
 (or ``.gif``) writes a video of the first trial: the camera view beside a
 frontal view of the robot in the airway.
+
+The explorer replans (``--replan K``, 4 by default for ``--policy
+explorer``): each episode that failed is simulated again from its state
+before its first step in generation ``--replan-generation`` (3, where the
+convenience prior hands over to the endoscope) K times with fresh noise,
+and becomes its first part followed by the first continuation that reaches
+the target. The physics is deterministic, so that is an episode the actions
+taken produce from the reset, within the same action budget; the JSON says
+how many episodes were replanned (``replanned``). ``--replan 0`` gives the
+greedy explorer alone.
 """
 
 from __future__ import annotations
