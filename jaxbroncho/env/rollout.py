@@ -70,14 +70,16 @@ def _where_episode(hit, a, b):
                         a, b)
 
 
-def _run(env, step, state, key, record=False, progress=True, branch_generation=None,
+def _run(env, step, state, key, log, record=False, progress=True, branch_generation=None,
          desc="rollout"):
     """Step a batch of episodes until all are done or ``max_actions`` steps.
 
-    Returns (final state, branch state, trace). The branch state holds, per
-    episode, the state before the first step taken with the tip in
-    generation ``branch_generation`` or deeper (the reset state where the
-    tip never got there, or when ``branch_generation`` is None).
+    ``log`` (n, max_actions) int32 numpy receives, in place, each episode's
+    action at its step index (``EnvState.steps``). Returns (final state,
+    branch state, trace). The branch state holds, per episode, the state
+    before the first step taken with the tip in generation
+    ``branch_generation`` or deeper (the reset state where the tip never got
+    there, or when ``branch_generation`` is None).
     """
     from tqdm import tqdm
 
@@ -97,8 +99,11 @@ def _run(env, step, state, key, record=False, progress=True, branch_generation=N
             hit = (state.pipeline_state.k >= branch_generation) & ~taken & (state.done == 0)
             branch = _where_episode(hit, state, branch)
             taken = taken | hit
+        live = np.asarray(state.done == 0)
+        at = np.asarray(state.pipeline_state.steps)
         key, k = jax.random.split(key)
-        state, _ = step(state, jax.random.split(k, n))
+        state, action = step(state, jax.random.split(k, n))
+        log[live, at[live]] = np.asarray(action)[live]
         bar.update(1)
         if bool(jnp.all(state.done > 0)):
             break
@@ -106,9 +111,16 @@ def _run(env, step, state, key, record=False, progress=True, branch_generation=N
     return state, branch, trace
 
 
+def reset_keys(seed: int, trials: int) -> jax.Array:
+    """The (trials, 2) reset keys ``run_trials`` uses for ``seed``."""
+    _, k_reset = jax.random.split(jax.random.PRNGKey(seed))
+    return jax.random.split(k_reset, trials)
+
+
 def run_trials(
     env: BronchoEnv, policy, trials: int, seed: int = 0, record: bool = False,
     progress: bool = True, replan: int = 0, replan_generation: int = 3,
+    return_actions: bool = False,
 ):
     """Run ``trials`` episodes to their end.
 
@@ -119,8 +131,9 @@ def run_trials(
     ``replan`` continuations with fresh noise, and the episode becomes its
     first part followed by the first continuation that reaches the target
     (kept as it was if none does). The physics is deterministic, so the
-    episode reported is one that the actions taken produce from the reset;
-    the action budget counts the whole episode.
+    episode reported is one that the actions taken produce from the reset
+    (``reset_keys``; tests/env/test_rollout.py replays them); the action
+    budget counts the whole episode.
 
     Returns:
       metrics: per-trial ``state.metrics`` at the end, numpy (trials,) each;
@@ -129,6 +142,9 @@ def run_trials(
       trace: with ``record``, trial 0's (tip position (3,), tip rotation
         (3, 3), robot nodes (n, 3), task row) per step, for ``write_video``
         (the first attempt, also where trial 0 was replanned).
+      actions: with ``return_actions``, (trials, max_actions) int32, each
+        episode's actions in order as the policy chose them (before the
+        convenience prior), -1 after its end.
     """
     if replan < 0:
         raise ValueError(f"replan = {replan}: use 0 (off) or a number of continuations")
@@ -136,31 +152,32 @@ def run_trials(
         raise ValueError(f"replan_generation = {replan_generation}: use a generation in [0, 32]")
     reset = jax.jit(jax.vmap(env.reset))
     step = _step_fn(env, policy)
-    key = jax.random.PRNGKey(seed)
-    key, k_reset = jax.random.split(key)
+    key, _ = jax.random.split(jax.random.PRNGKey(seed))
     k_replan = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-    state = reset(jax.random.split(k_reset, trials))
-    state, branch, trace = _run(env, step, state, key, record, progress,
+    state = reset(reset_keys(seed, trials))
+    log = np.full((trials, env.config.max_actions), -1, np.int32)
+    state, branch, trace = _run(env, step, state, key, log, record, progress,
                                 replan_generation if replan else None)
     metrics = {k: np.array(v) for k, v in state.metrics.items()}
-    if not replan:
-        return metrics, trace
-    metrics["episode/replanned"] = np.zeros(trials, np.float32)
-    failed = np.flatnonzero(metrics["episode/success"] <= 0)
-    if failed.size == 0:
-        return metrics, trace
-    # replan continuations of each failed episode, side by side in one batch.
-    idx = jnp.asarray(np.repeat(failed, replan))
-    start = jax.tree.map(lambda x: x[idx], branch)
-    end, _, _ = _run(env, step, start, k_replan, progress=progress, desc="replan")
-    ok = np.asarray(end.metrics["episode/success"] > 0).reshape(failed.size, replan)
-    for i, trial in enumerate(failed):
-        if ok[i].any():
-            j = i * replan + int(np.argmax(ok[i]))
-            for name, v in end.metrics.items():
-                metrics[name][trial] = np.asarray(v[j])
-            metrics["episode/replanned"][trial] = 1.0
-    return metrics, trace
+    failed = np.flatnonzero(metrics["episode/success"] <= 0) if replan else []
+    if replan:
+        metrics["episode/replanned"] = np.zeros(trials, np.float32)
+    if len(failed):
+        # replan continuations of each failed episode, side by side in one batch.
+        idx = np.repeat(failed, replan)
+        start = jax.tree.map(lambda x: x[jnp.asarray(idx)], branch)
+        first = np.asarray(start.pipeline_state.steps)
+        sub = np.where(np.arange(log.shape[1]) < first[:, None], log[idx], -1)
+        end, _, _ = _run(env, step, start, k_replan, sub, progress=progress, desc="replan")
+        ok = np.asarray(end.metrics["episode/success"] > 0).reshape(len(failed), replan)
+        for i, trial in enumerate(failed):
+            if ok[i].any():
+                j = i * replan + int(np.argmax(ok[i]))
+                for name, v in end.metrics.items():
+                    metrics[name][trial] = np.asarray(v[j])
+                metrics["episode/replanned"][trial] = 1.0
+                log[trial] = sub[j]
+    return (metrics, trace, log) if return_actions else (metrics, trace)
 
 
 def summarise(metrics: dict) -> dict:

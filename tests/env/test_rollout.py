@@ -1,4 +1,4 @@
-"""The rollout driver: replanning failed episodes from a branch state."""
+"""The rollout driver: replanning failed episodes, and replaying what it reports."""
 
 import jax
 import jax.numpy as jnp
@@ -30,8 +30,8 @@ def walk_env(env):
 
 def test_replanning_keeps_first_attempts_and_recovers_failed_ones(walk_env):
     plain, _ = rollout.run_trials(walk_env, _coin_policy, 8, seed=3, progress=False)
-    again, _ = rollout.run_trials(walk_env, _coin_policy, 8, seed=3, progress=False,
-                                  replan=3, replan_generation=0)
+    again, _, actions = rollout.run_trials(walk_env, _coin_policy, 8, seed=3, progress=False,
+                                           replan=3, replan_generation=0, return_actions=True)
     first_ok = plain["episode/success"] > 0
     assert 0 < first_ok.sum() < 8  # the walk reaches the target only sometimes
     replanned = again["episode/replanned"] > 0
@@ -46,6 +46,18 @@ def test_replanning_keeps_first_attempts_and_recovers_failed_ones(walk_env):
     summary = rollout.summarise(again)
     assert summary["replanned"] == int(replanned.sum())
     assert summary["success_rate"] == pytest.approx((first_ok | replanned).mean())
+    # Each reported episode, replanned ones included, is what its logged
+    # actions produce from the reset, with no policy in the loop.
+    np.testing.assert_array_equal((actions >= 0).sum(1), again["episode/actions"])
+    step = jax.jit(jax.vmap(walk_env.step))
+    state = jax.jit(jax.vmap(walk_env.reset))(rollout.reset_keys(3, 8))
+    for column in actions.T:
+        live = jnp.asarray(column >= 0)
+        state = rollout._where_episode(live, step(state, jnp.asarray(np.maximum(column, 0))), state)
+    for name in ("episode/success", "episode/actions", "episode/tl", "episode/f_max",
+                 "episode/exit_reason"):
+        np.testing.assert_allclose(np.asarray(state.metrics[name]), again[name], rtol=1e-6,
+                                   err_msg=name)
 
 
 def test_rollout_rejects_a_bad_replan_count_before_building_the_env():
