@@ -28,7 +28,8 @@ def bench_physics(args) -> dict:
     (so the robots are inside the airway, many of them touching the wall).
     Peer: ``physics.peer``, one catheter on one thread, each env step = one
     action + 200 implicit 1 ms MuJoCo steps (run to rest), timed over the same
-    number of actions.
+    number of actions. ``--stages`` adds ``stages_us_per_robot``, the median
+    time of each solver stage on the final states (``physics.profile``).
     """
     from jaxbroncho.physics import RobotConfig, init_state, make_model, step
     from jaxbroncho.physics.peer import bench_peer
@@ -60,10 +61,16 @@ def bench_physics(args) -> dict:
     jax.block_until_ready(states)
     seconds = time.perf_counter() - t
     per_s = args.batch * args.steps / seconds
+    stages = None
+    if args.stages:
+        from jaxbroncho.physics.profile import stage_times
+
+        nxt = random_actions(jax.random.PRNGKey(1), (1, args.batch))[0]  # the next step's
+        stages = stage_times(model, grid, states, nxt, entry, entry_dir)
     peer = bench_peer(cfg.n_sheath + cfg.n_endo, 0.1, cfg.endo_diameter / 2,
                       cfg.endo_E * cfg.endo_I, cfg.step_bend,
                       np.asarray(acts[:, 0]).repeat(max(1, 50 // args.steps + 1))[:50])
-    return {
+    out = {
         "what": "physics",
         "batch": args.batch,
         "seconds": seconds,
@@ -88,6 +95,9 @@ def bench_physics(args) -> dict:
                          "implicitfast) to rest",
         "peer_max_qvel_after_step": peer["peer_max_qvel_after_step"],
     }
+    if stages is not None:
+        out["stages_us_per_robot"] = stages
+    return out
 
 
 def bench_render(args) -> dict:
@@ -114,6 +124,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=5, help="timed env steps (physics)")
     ap.add_argument("--warmup", type=int, default=20,
                     help="untimed env steps before timing (physics)")
+    ap.add_argument("--stages", action="store_true",
+                    help="physics: also time each solver stage (physics.profile; ~2 min more)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
     out = COMMANDS[args.what](args)
