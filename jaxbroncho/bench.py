@@ -17,6 +17,110 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def _median_seconds(fn, args, repeats):
+    jax.block_until_ready(fn(*args))  # compile and warm
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int = 5) -> dict:
+    """Median wall time per robot (us) of each stage of one batched physics step.
+
+    Each stage of ``robot.step`` runs on its own as one jitted ``vmap`` over
+    the batch; the stages are cumulative programs, so each figure is a
+    difference of two timings:
+
+    - ``search_start``: the actuation applied and the linearised warm start
+      (``solver._search_start``: one forward-mode evaluation, two linear
+      solves for the predicted move, one evaluation of the guess);
+    - ``newton_iteration``: one Newton iteration of the stall search with
+      every lane iterating (Jacobian, LU solve, three line-search
+      evaluations), from the start plus 1 and plus 4 iterations;
+    - ``tail``: the stall search under its batch rule minus the start and
+      four iterations for all lanes (the robots that need more than four
+      iterations, in the compacted buffers);
+    - ``finish``: the full step minus the stall search (implicit-derivative
+      wrapper, final evaluation, new state);
+    - ``lu_solve``: one batched dense solve of the (2N, 2N) damped Jacobians
+      of these states alone (LAPACK ``getrf`` per matrix).
+
+    Medians of ``repeats`` calls damp the noise of a shared machine (10%
+    between runs is common) without removing it. The differences mean
+    something at bench batches (hundreds of robots or more); for a few
+    robots fixed per-call costs dominate and they can come out negative.
+
+    Args:
+      model: ``RobotModel``; grid: the wall (``ContactField`` or SDF grid).
+      states: ``RobotState`` batched on axis 0 (B robots).
+      actions: (B,) int32 actions, applied to ``states`` by every stage.
+      entry: (3,) m, entry_dir: (3,) unit, world.
+      repeats: timed calls per stage (>= 1).
+    Returns:
+      dict of floats, us per robot: ``step``, ``search_start``,
+      ``newton_iteration``, ``tail``, ``finish``, ``lu_solve``, and ``batch``.
+    """
+    from jaxbroncho.physics import rod, solver
+    from jaxbroncho.physics.robot import apply_action, step
+
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    batch = int(states.theta.shape[0])
+    if tuple(actions.shape) != (batch,):
+        raise ValueError(f"actions must be ({batch},), one per robot, got {tuple(actions.shape)}")
+    entry = jnp.asarray(entry, states.theta.dtype)
+    entry_dir = jnp.asarray(entry_dir, states.theta.dtype)
+    base = rod.base_frame(entry_dir)
+    tip_force = jnp.zeros(3, states.theta.dtype)
+
+    def start(st, a):
+        return solver._search_start(model, grid, apply_action(model, st, a), entry, base,
+                                    tip_force)
+
+    def iterate(st, a, n):
+        s, c = start(st, a)
+        return solver._search_iterate(model, grid, s, c.replace(done=jnp.zeros((), bool)), n)
+
+    def search(st, a):
+        return solver.stall_search(model, grid, apply_action(model, st, a), entry, base,
+                                   tip_force)
+
+    def full(st, a):
+        return step(model, grid, st, a, entry, entry_dir)
+
+    def matrix(st, a):
+        st = apply_action(model, st, a)
+        lay = rod.layout(model, st.solved_actuation)
+        prob = solver._Problem(model, grid, entry, base, tip_force)
+        ev = prob.eval(st.theta, lay)
+        ch = solver._jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                              ev.w, model.contact_stiffness)
+        return ch.damped(solver._MU_START), -ev.r.reshape(-1)
+
+    def timed(f, *args):
+        return _median_seconds(jax.jit(jax.vmap(f)), args, repeats) / batch * 1e6
+
+    t_step = timed(full, states, actions)
+    t_start = timed(start, states, actions)
+    t_one = timed(lambda st, a: iterate(st, a, 1), states, actions)
+    t_four = timed(lambda st, a: iterate(st, a, 4), states, actions)
+    t_search = timed(search, states, actions)
+    mats, rhs = jax.jit(jax.vmap(matrix))(states, actions)
+    t_lu = timed(jnp.linalg.solve, mats, rhs)
+    return {
+        "batch": batch,
+        "step": t_step,
+        "search_start": t_start,
+        "newton_iteration": (t_four - t_one) / 3.0,
+        "tail": t_search - t_four,
+        "finish": t_step - t_search,
+        "lu_solve": t_lu,
+    }
+
+
 def bench_physics(args) -> dict:
     """Vmapped quasi-static steps with contact under random actions, and the MuJoCo peer.
 
@@ -29,7 +133,7 @@ def bench_physics(args) -> dict:
     Peer: ``physics.peer``, one catheter on one thread, each env step = one
     action + 200 implicit 1 ms MuJoCo steps (run to rest), timed over the same
     number of actions. ``--stages`` adds ``stages_us_per_robot``, the median
-    time of each solver stage on the final states (``physics.profile``).
+    time of each solver stage on the final states (``physics_stages``).
     """
     from jaxbroncho.physics import RobotConfig, init_state, make_model, step
     from jaxbroncho.physics.peer import bench_peer
@@ -63,10 +167,8 @@ def bench_physics(args) -> dict:
     per_s = args.batch * args.steps / seconds
     stages = None
     if args.stages:
-        from jaxbroncho.physics.profile import stage_times
-
-        nxt = random_actions(jax.random.PRNGKey(1), (1, args.batch))[0]  # the next step's
-        stages = stage_times(model, grid, states, nxt, entry, entry_dir)
+        nxt = random_actions(jax.random.PRNGKey(1), (1, args.batch))[0]  # one more step
+        stages = physics_stages(model, grid, states, nxt, entry, entry_dir)
     peer = bench_peer(cfg.n_sheath + cfg.n_endo, 0.1, cfg.endo_diameter / 2,
                       cfg.endo_E * cfg.endo_I, cfg.step_bend,
                       np.asarray(acts[:, 0]).repeat(max(1, 50 // args.steps + 1))[:50])
@@ -125,7 +227,7 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=20,
                     help="untimed env steps before timing (physics)")
     ap.add_argument("--stages", action="store_true",
-                    help="physics: also time each solver stage (physics.profile; ~2 min more)")
+                    help="physics: also time each solver stage (~2 min more)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
     out = COMMANDS[args.what](args)
