@@ -32,8 +32,6 @@ from jaxbroncho.airways.sdf import SDFGrid, grid_distance, grid_distance_and_gra
 
 _BRICK = 8  # cells per brick edge
 _APRON = _BRICK + 1  # lattice points per brick edge
-_CORNERS = tuple((dx * _APRON + dy) * _APRON + dz
-                 for dx in (0, 1) for dy in (0, 1) for dz in (0, 1))
 _SIGNS = np.asarray([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
 
 
@@ -126,8 +124,12 @@ def field_depth_and_normal(field: ContactField, p: jax.Array):
     c = iu // _BRICK
     i = iu - c * _BRICK
     bid = field.table[c[0], c[1], c[2]]
-    base = bid * _APRON**3 + (i[0] * _APRON + i[1]) * _APRON + i[2]
-    v = field.data[base + jnp.asarray(_CORNERS)].astype(dt)  # (8, 4)
+    # The cell's 2 x 2 x 2 corners as one window of the (brick, i, j, k, 4)
+    # view: one gather of 32 floats (four runs of 8) per sample instead of
+    # eight of 4, the same values in the same (dx, dy, dz) order.
+    lattice = field.data.reshape(-1, _APRON, _APRON, _APRON, 4)
+    v = jax.lax.dynamic_slice(lattice, (bid, i[0], i[1], i[2], 0),
+                              (1, 2, 2, 2, 4)).reshape(8, 4).astype(dt)
     s = jnp.asarray(_SIGNS, dt)
     wa = s * f + (1 - s) * (1 - f)  # (8, 3) per-axis weights
     w = jnp.prod(wa, axis=1)
