@@ -206,16 +206,25 @@ _POOL_OFFSETS = np.array(
 )
 
 
-def _evaluate(distance, pts: np.ndarray, chunk: int) -> np.ndarray:
-    """distance at (n, 3) points, in fixed-size chunks (one trace per shape)."""
-    fn = jax.vmap(distance)
-    out = np.empty(len(pts), np.float32)
-    for s in range(0, len(pts), chunk):
-        block = pts[s:s + chunk]
-        pad = np.zeros((chunk, 3), np.float32)
-        pad[: len(block)] = block
-        out[s:s + len(block)] = np.asarray(fn(jnp.asarray(pad)))[: len(block)]
-    return out
+def _distances(field, chunk: int):
+    """A function (n, 3) float32 points -> (n,) float32 distances of ``field``.
+
+    One jitted ``vmap`` of ``field.distance`` over fixed-size chunks (one
+    trace; the last chunk is padded), with the field as an argument rather
+    than a baked constant, so a large grid is not compiled into the program.
+    """
+    fn = jax.jit(jax.vmap(lambda f, p: f.distance(p), in_axes=(None, 0)))
+
+    def evaluate(pts: np.ndarray) -> np.ndarray:
+        out = np.empty(len(pts), np.float32)
+        for s in range(0, len(pts), chunk):
+            block = pts[s:s + chunk]
+            pad = np.zeros((chunk, 3), np.float32)
+            pad[: len(block)] = block
+            out[s:s + len(block)] = np.asarray(fn(field, jnp.asarray(pad)))[: len(block)]
+        return out
+
+    return evaluate
 
 
 def bake_render_grid(
@@ -239,9 +248,10 @@ def bake_render_grid(
     |d| < 16 mm to within 8 um (2**-11 relative), finer near the wall.
 
     Args:
-      field: a field with ``distance(p)``, p (3,) metres -> () metres; it
-        must read more than ``band`` + half a brick diagonal wherever it is
-        clamped.
+      field: a pytree field (``GridField``, ``AnalyticField``) with
+        ``distance(p)``, p (3,) metres -> () metres. Where it is clamped below
+        ``band`` + half a brick diagonal the first pass cannot drop bricks,
+        and every brick's samples are read (same result, slower).
       lo, hi: (3,) float, metres: box to cover.
       spacing: sample spacing h, metres, > 0.
       band: metres, >= 2 h: tissue kept outside the wall.
@@ -264,20 +274,29 @@ def bake_render_grid(
     bs = BRICK * spacing
     origin = lo - 0.5 * bs
     shape = np.ceil((hi - origin) / bs).astype(int) + 1
+    evaluate = _distances(field, chunk)
     # 1. Bricks that may hold the lumen or the band (the SDF is 1-Lipschitz).
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
     centres = (origin + (idx + 0.5) * bs).astype(np.float32)
     reach = band + 0.5 * np.sqrt(3.0) * bs
-    active = _evaluate(field.distance, centres, chunk) <= reach
-    coords = idx[active]
-    # 2. Their samples (with the apron).
+    active = idx[evaluate(centres) <= reach]
+    # 2. Their samples (with the apron), a chunk of bricks at a time: a field
+    # clamped below ``reach`` makes every brick active (50M samples for the
+    # test airway), and holding all their points at once took gigabytes.
     local = np.stack(np.meshgrid(*[np.arange(APRON)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    pts = (origin + (coords[:, None, :] * BRICK + local[None]) * spacing).reshape(-1, 3)
-    vals = _evaluate(field.distance, pts.astype(np.float32), chunk).reshape(-1, APRON, APRON, APRON)
     far = float(max(2.0 * band, 4.0 * spacing))
-    vals = np.minimum(vals, far)
-    keep = vals.min(axis=(1, 2, 3)) <= band
-    coords, vals = coords[keep], vals[keep]
+    per = max(1, chunk // APRON**3)  # bricks per pass
+    kept_coords, kept_vals = [], []
+    for s in range(0, len(active), per):
+        part = active[s:s + per]
+        pts = (origin + (part[:, None, :] * BRICK + local[None]) * spacing).reshape(-1, 3)
+        vals = evaluate(pts.astype(np.float32)).reshape(-1, APRON, APRON, APRON)
+        vals = np.minimum(vals, far)
+        keep = vals.min(axis=(1, 2, 3)) <= band
+        kept_coords.append(part[keep])
+        kept_vals.append(vals[keep])
+    coords = np.concatenate(kept_coords + [np.zeros((0, 3), int)])
+    vals = np.concatenate(kept_vals + [np.zeros((0, APRON, APRON, APRON), np.float32)])
     n = len(coords)
     table = np.full(shape, n, np.int32)  # brick n: the empty brick
     table[tuple(coords.T)] = np.arange(n, dtype=np.int32)
