@@ -32,7 +32,6 @@ from jaxbroncho.airways.sdf import SDFGrid, grid_distance, grid_distance_and_gra
 
 _BRICK = 8  # cells per brick edge
 _APRON = _BRICK + 1  # lattice points per brick edge
-_SIGNS = np.asarray([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
 
 
 @struct.dataclass
@@ -130,13 +129,26 @@ def field_depth_and_normal(field: ContactField, p: jax.Array):
     lattice = field.data.reshape(-1, _APRON, _APRON, _APRON, 4)
     v = jax.lax.dynamic_slice(lattice, (bid, i[0], i[1], i[2], 0),
                               (1, 2, 2, 2, 4)).reshape(8, 4).astype(dt)
-    s = jnp.asarray(_SIGNS, dt)
-    wa = s * f + (1 - s) * (1 - f)  # (8, 3) per-axis weights
-    w = jnp.prod(wa, axis=1)
-    ds = 2 * s - 1  # d(weight factor)/df
-    dw = jnp.stack([ds[:, 0] * wa[:, 1] * wa[:, 2], wa[:, 0] * ds[:, 1] * wa[:, 2],
-                    wa[:, 0] * wa[:, 1] * ds[:, 2]], axis=1) * field.inv_spacing.astype(dt)
-    return w @ v[:, 0], w @ v[:, 1:], v[:, 1:].T @ dw, dw.T @ v[:, 0]
+    # The interpolants as sums over the eight corners written out term by
+    # term: under vmap a (8,) contraction lowers to a batched dot run matrix
+    # by matrix, the written-out sums to one fused loop (about 2x faster).
+    inv = field.inv_spacing.astype(dt)
+    wx, wy, wz = (1 - f[0], f[0]), (1 - f[1], f[1]), (1 - f[2], f[2])
+    sg = (-inv, inv)
+    dist, n, dd = 0.0, [0.0] * 3, [0.0] * 3
+    dn = [[0.0] * 3 for _ in range(3)]
+    for corner in range(8):
+        a, b, e = corner >> 2, (corner >> 1) & 1, corner & 1
+        w = wx[a] * wy[b] * wz[e]
+        dw = (sg[a] * wy[b] * wz[e], wx[a] * sg[b] * wz[e], wx[a] * wy[b] * sg[e])
+        vc = v[corner]
+        dist = dist + w * vc[0]
+        for k in range(3):
+            n[k] = n[k] + w * vc[1 + k]
+            dd[k] = dd[k] + dw[k] * vc[0]
+            for j in range(3):
+                dn[k][j] = dn[k][j] + vc[1 + k] * dw[j]
+    return dist, jnp.stack(n), jnp.stack([jnp.stack(row) for row in dn]), jnp.stack(dd)
 
 # Tetrahedral stencil: sum_k v_k v_k^T = 4 I and sum_k v_k = 0, so
 # sum_k v_k d(p + delta v_k) / (4 delta) is the gradient to O(delta^2) and the
