@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -179,6 +180,7 @@ def bench_physics(args) -> dict:
         "per_s": per_s,
         "compile_s": compile_s,
         "devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "peer": "mujoco-catheter-capsule-chain",
         "peer_per_s": peer["peer_per_s"],
         "ratio": per_s / peer["peer_per_s"],

@@ -7,6 +7,7 @@ call, timed after compilation.
 
 from __future__ import annotations
 
+import os
 import time
 
 import jax
@@ -37,6 +38,7 @@ def bench_env(batch: int, steps: int = 5, case: str = "default", task: str = "UL
         "per_s": batch * steps / seconds,
         "compile_s": compile_s,
         "devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "steps": steps,
         "image": [env.camera.height, env.camera.width],
         "converged_fraction": float(jnp.mean(state.metrics["step/converged"])),

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 
 import jax
@@ -83,6 +84,7 @@ def bench_render(
         "cpu_ms_per_frame": 1e3 * cpu / batch,
         "compile_s": compile_s,
         "devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "resolution": [cfg.height, cfg.width],
         "steps": cfg.steps,
     }
