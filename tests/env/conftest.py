@@ -1,3 +1,4 @@
+import jax
 import pytest
 
 from jaxbroncho import physics
@@ -21,3 +22,20 @@ def small_airway_env():
 def env(small_airway_env):
     cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=50)
     return BronchoEnv(cfg, airway=small_airway_env, robot=ROBOT, camera=CAMERA)
+
+
+@pytest.fixture(scope="session")
+def jitted(env):
+    """``env``'s reset and step, jitted once for the whole session.
+
+    Compiling either takes 20-30 s on 2 cores, and calling them unjitted
+    compiles their loops piece by piece (50 s for the first reset), so tests
+    share these instead.
+    """
+    return jax.jit(env.reset), jax.jit(env.step)
+
+
+@pytest.fixture(scope="session")
+def first_state(jitted):
+    """``env.reset(PRNGKey(0))``: the robot at its initial insertion in the trachea."""
+    return jitted[0](jax.random.PRNGKey(0))

@@ -13,11 +13,6 @@ from jaxbroncho.env.config import EXIT_NUMERICAL, anatomy_configs
 from jaxbroncho.env.tasks import target_branches
 
 
-@pytest.fixture(scope="module")
-def jitted(env):
-    return jax.jit(env.reset), jax.jit(env.step)
-
-
 def test_reset_and_step_observations(env, jitted):
     reset, step = jitted
     s = reset(jax.random.PRNGKey(0))
@@ -66,9 +61,9 @@ def test_brax_wrappers(env):
     np.testing.assert_allclose(np.asarray(s.pipeline_state.robot.nodes), first, atol=1e-7)
 
 
-def test_action_validation(env, jitted):
+def test_action_validation(env, jitted, first_state):
     _, step = jitted
-    s = env.reset(jax.random.PRNGKey(0))
+    s = first_state
     for bad in (12, -1, 2.5, np.array([1, 2])):
         with pytest.raises(ValueError, match="action"):
             env.step(s, bad)
@@ -88,8 +83,8 @@ def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
     assert np.all(np.isfinite(np.asarray(out.obs["proprio"])))
 
 
-def test_prior_maps_actions_to_the_allowed_tube(env):
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+def test_prior_maps_actions_to_the_allowed_tube(env, first_state):
+    es = first_state.pipeline_state
     assert int(env.apply_prior(es, jnp.int32(8))) == 2  # endoscope bend -> sheath bend at gen 0
     deep = es.replace(k=jnp.int32(3))
     assert int(env.apply_prior(deep, jnp.int32(0))) == 6

@@ -44,8 +44,8 @@ def test_bend_actions_turn_the_tip_towards_their_axis(offset, column):
         assert turn[column] > 0.02 and abs(turn[1 - column]) < 1e-3 * turn[column] + 1e-6
 
 
-def test_explorer_inserts_when_aligned_and_bends_otherwise(env):
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+def test_explorer_inserts_when_aligned_and_bends_otherwise(env, first_state):
+    es = first_state.pipeline_state
     quiet = ExplorerConfig(noise=0.0)
     act = int(explorer_action(env, es, jax.random.PRNGKey(0), quiet))
     assert act == 0  # straight down the trachea: insert the sheath
@@ -59,8 +59,8 @@ def test_explorer_inserts_when_aligned_and_bends_otherwise(env):
         ExplorerConfig(noise=2.0)
 
 
-def test_explorer_retracts_the_tube_that_bears_the_force(env):
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+def test_explorer_retracts_the_tube_that_bears_the_force(env, first_state):
+    es = first_state.pipeline_state
     quiet = ExplorerConfig(noise=0.0)
     n_sheath = env.model.n_sheath
     force = jnp.zeros_like(es.robot.contact_force)
@@ -87,8 +87,8 @@ def _with_tasks(env, **fields):
     return copy
 
 
-def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env):
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env, first_state):
+    es = first_state.pipeline_state
     quiet = ExplorerConfig(noise=0.0, temperature=0.0)
     act = jax.jit(lambda e, k: lookahead_action(env, e, k, quiet))
     assert int(act(es, jax.random.PRNGKey(0))) == 0  # insert the sheath
@@ -100,11 +100,11 @@ def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env):
         ExplorerConfig(temperature=-1.0)
 
 
-def test_lookahead_weighs_the_simulated_contact_force(env):
+def test_lookahead_weighs_the_simulated_contact_force(env, first_state):
     # Push the sheath straight down until the wall holds it, then let the
     # force term dominate: the pick is the candidate whose simulated outcome
     # loads the wall least, and it unloads the wall.
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    es = first_state.pipeline_state
     model = env.model
 
     @jax.jit
@@ -130,8 +130,8 @@ def test_lookahead_weighs_the_simulated_contact_force(env):
     assert forces[pick] < f_now
 
 
-def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env):
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env, first_state):
+    es = first_state.pipeline_state
     # The sideways path of the test above: bending the sheath towards +x wins,
     # unless the cap rules out any sheath bend past 0.1 rad.
     t = env.tasks
@@ -158,11 +158,13 @@ def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env):
         ExplorerConfig(sheath_bend_max=-1.0)
 
 
-def test_lookahead_does_not_undo_the_last_bend_and_keeps_the_sheath_in_one_plane(env):
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+def test_lookahead_does_not_undo_the_last_bend_and_keeps_the_sheath_in_one_plane(
+    env, jitted, first_state
+):
+    es = first_state.pipeline_state
     assert int(es.last_action) == -1
-    assert int(env.step(env.reset(jax.random.PRNGKey(0)), jnp.int32(BENDX_POS))
-               .pipeline_state.last_action) == BENDX_POS
+    step = jitted[1]
+    assert int(step(first_state, jnp.int32(BENDX_POS)).pipeline_state.last_action) == BENDX_POS
     quiet = dict(noise=0.0, temperature=0.0)
 
     off = dict(w_reverse=0.0, w_sheath_planar=0.0)

@@ -17,10 +17,10 @@ def _coin_policy(es, key):
 
 
 @pytest.fixture(scope="module")
-def walk_env(env):
+def walk_env(env, first_state):
     # The target counts as reached three net insertions (9 mm) down the
     # trachea, so whether a 12-action walk gets there depends on its coins.
-    es = env.reset(jax.random.PRNGKey(0)).pipeline_state
+    es = first_state.pipeline_state
     tip, _ = physics.tip_pose(env.model, es.robot)
     dist = float(jnp.linalg.norm(tip - env.tasks.target[0]))
     cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=12,
