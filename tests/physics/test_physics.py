@@ -286,6 +286,40 @@ def test_contact_through_the_field(tube):
     assert float(g) == pytest.approx(float(fd), rel=2e-2, abs=1e-4)
 
 
+def _assert_same_equilibrium(model, grid, batch, ref, other):
+    """Two searches' shapes are one equilibrium up to their residuals.
+
+    Both residuals are under the tolerance (up to ~3e-5 N m here), and the
+    softest joint (~0.08 N m/rad) lets a shape move by 1e-3 rad within it: a
+    lane that rounds one more Newton iteration out of the same start ends up
+    to 8e-5 rad away. So the shape difference must be the one the residual
+    difference implies, J^{-1} (r(other) - r(ref)) with J the exact Jacobian
+    of the residual (``jacfwd``) at the reference shape, and both residuals
+    must be within tolerance. ref, other: ``stall_search`` outputs for the
+    (8,) robots of ``batch``.
+    """
+    from jaxbroncho.physics import rod, solver
+
+    prob = solver._Problem(model, grid, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
+
+    def one(st, frac, a, b):  # a, b: (N, 2) rad
+        lay = rod.layout(model, solver._lerp(st.solved_actuation, st.actuation, frac))
+
+        def r(v):  # (2N,) -> (2N,) N m
+            return prob.eval(v.reshape(b.shape), lay).r.reshape(-1)
+
+        jac = jax.jacfwd(r)(b.reshape(-1))
+        implied = jnp.linalg.solve(jac, r(a.reshape(-1)) - r(b.reshape(-1)))
+        res = jnp.max(jnp.abs(r(a.reshape(-1))))
+        return (a - b).reshape(-1), implied, res, prob.tolerance(lay, prob.eval(b, lay))
+
+    diff, implied, res, tol = jax.jit(jax.vmap(one))(batch, ref[0], other[1], ref[1])
+    # The other shape is converged too, to the rounding of one float32
+    # evaluation of a shape (up to 5e-6 N m between the loop's and this one).
+    assert bool(jnp.all(res <= tol + TINY.tol))
+    np.testing.assert_allclose(np.asarray(diff), np.asarray(implied), atol=1e-6)
+
+
 def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
     """The compacted batch rule of the stall search gives each robot its plain result.
 
@@ -317,9 +351,9 @@ def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
     # at a tolerance of 1e-5 N m that can cost one more Newton iteration).
     for i in (0, 3):
         np.testing.assert_array_equal(np.asarray(fast[i]), np.asarray(plain[i]))
+    assert bool(jnp.all(plain[3]))
     assert int(jnp.max(jnp.abs(fast[2] - plain[2]))) <= 1
-    np.testing.assert_allclose(np.asarray(fast[1]), np.asarray(plain[1]), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(fast[4]), np.asarray(plain[4]), atol=TINY.tol)
+    _assert_same_equilibrium(model, tube, batch, plain, fast)
     its = np.asarray(plain[2])
     assert its.max() > its.min() + 2  # the batch has a tail to compact
     # A batched model (per-robot stiffness) under forward mode takes the same
@@ -334,5 +368,7 @@ def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
 
     bend = batch.actuation.sheath_bend[:, 0]
     out, tan = jax.jit(lambda x: jax.jvp(search_of, (x,), (jnp.ones_like(x),)))(bend)
-    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(plain[1]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(out[3]), np.asarray(plain[3]))
+    assert int(jnp.max(jnp.abs(out[2] - plain[2]))) <= 1
+    _assert_same_equilibrium(model, tube, batch, plain, out)
     assert float(jnp.max(jnp.abs(tan[1]))) == 0.0
