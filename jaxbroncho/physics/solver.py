@@ -15,7 +15,8 @@ form A_a^T (S_b - tr S_b I) A_b for joints a <= b; both are rank 9 above and
 below the diagonal, so the matrix is two (2N, 9) x (9, 2N) products. A
 Marquardt damping (mu diag, adapted per iteration) handles indefinite
 Jacobians (buckling); the system is solved by LU. Steps are capped per joint
-and taken by a three-point line search: the longest that lowers the total
+and taken by a two-point line search (the full step, and the step to just
+past the first new contact, or 0.2): the longer that lowers the total
 potential energy (Armijo), else the one that lowers |r|^2 most; iterations
 stop when max |r| < tol + rtol * L sum|W| + k_c eps |p| L sqrt(n_touching)
 (the float32 rounding floor, ``_Problem.tolerance``).
@@ -27,7 +28,7 @@ the wall beyond ``force_limit`` is cut back to 1/2, 1/4 or none of it, so
 the wall is never loaded beyond the limit and deep penetrations cannot
 build up. The evaluation of
 the accepted line-search point is the next iteration's, so an iteration
-costs one Jacobian and three residual evaluations. Under ``vmap`` the search
+costs one Jacobian and two residual evaluations. Under ``vmap`` the search
 has its own batch rule (``_search_batch``): after the first iterations only
 the robots still iterating go on, compacted into smaller buffers, so the
 batch no longer pays the slowest robot's iteration count on every lane.
@@ -57,7 +58,7 @@ from jaxbroncho.physics.config import RobotModel
 from jaxbroncho.physics.state import RobotState
 from jaxbroncho.physics.wall import contact_forces, gaps
 
-_ALPHAS = (1.0, 0.2, 0.04)
+_ALPHAS = (1.0, 0.2)  # line search: full step; the last is replaced by a contact onset
 _FRACTIONS = (1.0, 0.5, 0.25, 0.0)  # stall search: tried parts of an actuation change
 _EARLY_OVER = 4.0  # stall search: reject a trial whose iterate exceeds this x the limit
 _MU_MIN, _MU_START, _MU_MAX = 1e-4, 1e-2, 1e4  # Marquardt damping (relative to the diagonal)
@@ -270,7 +271,7 @@ class _Problem:
         return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
 
     def line_search(self, theta, lay, ev, d, mu, restart, restart_lay, do_restart):
-        """Take the step d by a three-point line search, or restart.
+        """Take the step d by a two-point line search, or restart.
 
         Returns (theta', its ``_Eval``, next damping). The longest step that
         lowers the potential energy (Armijo) is taken, else the one that lowers
