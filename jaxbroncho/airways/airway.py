@@ -96,7 +96,9 @@ def _load_grid(path: Path) -> sdf_lib.SDFGrid | None:
 
 def _save_grid(path: Path, grid: sdf_lib.SDFGrid) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
+    # A name of this process's own: two processes baking the same airway at
+    # once (parallel test workers, two jobs) must not write one temporary file.
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     np.savez(tmp, **{f.name: np.asarray(getattr(grid, f.name)) for f in dataclasses.fields(grid)})
     os.replace(tmp, path)  # atomic: a killed bake never leaves a broken cache
 

@@ -1,5 +1,7 @@
 """SDF sign, accuracy (analytic vs exact tube distance, grid vs analytic), gradients."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -137,3 +139,30 @@ def test_combined_grids_read_each_anatomy_at_its_shift():
         combine_grids([tube, finer])
     with pytest.raises(ValueError, match="at least one"):
         combine_grids([])
+
+
+def test_grid_cache_saves_through_a_temporary_of_its_own(small_airway, tmp_path, monkeypatch):
+    """A baked grid saved to the cache loads back equal, through a temporary
+    file named for the saving process: two processes baking the same airway
+    at once (parallel test workers, two jobs) never write one temporary, and
+    nothing temporary is left behind."""
+    from jaxbroncho.airways import airway
+
+    path = tmp_path / "airways" / "test-small-0123456789abcdef.npz"
+    written, savez = [], np.savez
+
+    def record(file, **arrays):
+        written.append(Path(file).name)
+        savez(file, **arrays)
+
+    monkeypatch.setattr(airway.np, "savez", record)
+    for pid in (1001, 1002):  # two processes, one after the other
+        monkeypatch.setattr(airway.os, "getpid", lambda pid=pid: pid)
+        airway._save_grid(path, small_airway.grid)
+    assert len(set(written)) == 2 and path.name not in written
+    loaded = airway._load_grid(path)
+    assert loaded is not None
+    for name in ("origin", "spacing", "table", "subtable", "pool", "far", "band"):
+        np.testing.assert_array_equal(np.asarray(getattr(loaded, name)),
+                                      np.asarray(getattr(small_airway.grid, name)))
+    assert [p.name for p in path.parent.iterdir()] == [path.name]
