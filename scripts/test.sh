@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Set up, lint, and run the test suite (small configs; from a clean clone about 24 minutes
-# on 2 cores, most of it compilation; the persistent cache in .cache/ makes reruns faster).
+# Set up, lint, and run the test suite (small configs; most of its time is XLA compiling,
+# which runs on one core, so two pytest workers share the files: JAXBRONCHO_TEST_WORKERS,
+# default 2; 0 runs in this process. The persistent cache in .cache/ makes reruns faster).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 .venv/bin/python -m ruff check jaxbroncho tests
-exec .venv/bin/python -m pytest "$@"
+exec .venv/bin/python -m pytest -n "${JAXBRONCHO_TEST_WORKERS:-2}" --dist loadfile "$@"
