@@ -64,7 +64,7 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
       dict of floats, us per robot: ``step``, ``search_start``,
       ``newton_iteration``, ``tail``, ``finish``, ``lu_solve``, and ``batch``.
     """
-    from jaxbroncho.physics import rod, solver
+    from jaxbroncho.physics import newton, rod, solver
     from jaxbroncho.physics.robot import apply_action, step
 
     if repeats < 1:
@@ -95,11 +95,11 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
     def matrix(st, a):
         st = apply_action(model, st, a)
         lay = rod.layout(model, st.solved_actuation)
-        prob = solver._Problem(model, grid, entry, base, tip_force)
+        prob = newton.Problem(model, grid, entry, base, tip_force)
         ev = prob.eval(st.theta, lay)
-        ch = solver._jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
-                              ev.w, model.contact_stiffness)
-        return ch.damped(solver._MU_START), -ev.r.reshape(-1)
+        ch = newton.jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                             ev.w, model.contact_stiffness)
+        return ch.damped(newton.MU_START), -ev.r.reshape(-1)
 
     def timed(f, *args):
         return _median_seconds(jax.jit(jax.vmap(f)), args, repeats) / batch * 1e6

@@ -120,7 +120,7 @@ def test_contact_straight_tube(tube):
 
 def test_jacobian_matches_autodiff(tube):
     """The analytic chain Jacobian (contact, bending, geometric) is jacfwd of the residual."""
-    from jaxbroncho.physics import rod, solver
+    from jaxbroncho.physics import newton, rod
 
     model = make_model(TINY)
     s = jax.jit(init_state)(model, tube, ENTRY, DOWN)
@@ -128,7 +128,7 @@ def test_jacobian_matches_autodiff(tube):
     for a in [0] * 15 + [2] * 6:
         s = f(model, tube, s, a, ENTRY, DOWN)
     assert float(contact_force_max(s)) > 0.0
-    prob = solver._Problem(model, tube, ENTRY, rod.base_frame(DOWN), jnp.asarray([1e-3, 0, 0]))
+    prob = newton.Problem(model, tube, ENTRY, rod.base_frame(DOWN), jnp.asarray([1e-3, 0, 0]))
     lay = rod.layout(model, s.actuation)
     # At the shape found, with a small tip load on top. (0.01 rad off it the
     # closed-form geometric part is off by 4e-4 of the largest entry.)
@@ -136,8 +136,8 @@ def test_jacobian_matches_autodiff(tube):
 
     def both(theta):
         ev = prob.eval(theta, lay)
-        ch = solver._jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
-                              ev.w, model.contact_stiffness)
+        ch = newton.jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                             ev.w, model.contact_stiffness)
         auto = jax.jacfwd(lambda t: prob.eval(t, lay).r)(theta).reshape(ch.matrix().shape)
         return ch.matrix(), auto, jnp.sum(ev.phi > 0.0)
 
@@ -298,9 +298,9 @@ def _assert_same_equilibrium(model, grid, batch, ref, other):
     must be within tolerance. ref, other: ``stall_search`` outputs for the
     (8,) robots of ``batch``.
     """
-    from jaxbroncho.physics import rod, solver
+    from jaxbroncho.physics import newton, rod, solver
 
-    prob = solver._Problem(model, grid, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
+    prob = newton.Problem(model, grid, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
 
     def one(st, frac, a, b):  # a, b: (N, 2) rad
         lay = rod.layout(model, solver._lerp(st.solved_actuation, st.actuation, frac))

@@ -1,0 +1,311 @@
+"""The equilibrium problem of one robot and one damped Newton iteration on it.
+
+Equilibrium is the root of the joint-torque residual (N, 2), N m:
+
+  r(theta) = k (theta - rest)                         bending (``rod.layout``)
+           + A^T sum_{m past j} (p_m - x_j) x W_m     load moments about joint j
+
+with W_m = k_c max(phi_m, 0) n_m the wall's penalty force on sample m
+(reversed) and W_tip -= F for an optional dead tip load F. ``Problem``
+evaluates it (``Eval``: kinematics, wall gaps, loads, residual), its
+potential energy and its float32 rounding floor (``Problem.tolerance``),
+and takes one damped Newton step: the exact analytic Jacobian (``jacobian``:
+the bending diagonal, the contact term sum_m J_m^T C_m J_m with C_m =
+dW_m/dp, the stencil's exact depth gradient and normal derivative, so not
+symmetric, from 3x3 suffix sums along the chain, and the geometric stiffness
+of the loads in closed form A_a^T (S_b - tr S_b I) A_b for joints a <= b;
+both are rank 9 above and below the diagonal, so the matrix is two
+(2N, 9) x (9, 2N) products, ``Chain``). A Marquardt damping (mu diag,
+adapted per iteration) handles indefinite Jacobians (buckling); the system
+is solved by LU. Steps are capped per joint and taken by a two-point line
+search (the full step, and the step to just past the first new contact,
+``predicted_gap``, or 0.2): the longer that lowers the total potential
+energy (Armijo), else the one that lowers |r|^2 most; iterations stop when
+max |r| < tol + rtol * L sum|W| + k_c eps |p| L sqrt(n_touching).
+
+It knows nothing of actuation changes, stalls or batching: ``solver`` runs
+these iterations in its stall search and differentiates the root.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxbroncho.physics import rod
+from jaxbroncho.physics.wall import gaps
+
+_ALPHAS = (1.0, 0.2)  # line search: full step; the last is replaced by a contact onset
+MU_MIN, MU_START, MU_MAX = 1e-4, 1e-2, 1e4  # Marquardt damping (relative to the diagonal)
+
+
+def _suffix(x):
+    """Sum over elements j..N-1 for each j (axis 0)."""
+    return jnp.flip(jnp.cumsum(jnp.flip(x, 0), axis=0), 0)
+
+
+def _loads(phi, normal, kc, tip_force):
+    """(M, 3) N: minus the external force on each sample; the tip load is on the last."""
+    w = (kc * jnp.maximum(phi, 0.0))[:, None] * normal
+    return w.at[-1].add(-tip_force)
+
+
+def _residual(theta, lay, kin, w):
+    """(N, 2) N m: joint-torque imbalance."""
+    n = theta.shape[0]
+    p = kin.samples.reshape(n, 2, 3)
+    wm = w.reshape(n, 2, 3)
+    mom = _suffix(jnp.sum(jnp.cross(p, wm), axis=1))
+    frc = _suffix(jnp.sum(wm, axis=1))
+    torque = mom - jnp.cross(kin.nodes[:-1], frc)
+    return lay.stiffness[:, None] * (theta - lay.rest) + jnp.einsum("jip,ji->jp", kin.axes, torque)
+
+
+def _skew_rows(v):
+    """(..., 3) -> (..., 3, 3) cross-product matrices, [v]x u = v x u."""
+    z = jnp.zeros_like(v[..., 0])
+    return jnp.stack([
+        jnp.stack([z, -v[..., 2], v[..., 1]], -1),
+        jnp.stack([v[..., 2], z, -v[..., 0]], -1),
+        jnp.stack([-v[..., 1], v[..., 0], z], -1),
+    ], -2)
+
+
+def _t(a):
+    return jnp.swapaxes(a, -1, -2)
+
+
+@struct.dataclass
+class Chain:
+    """dr/dtheta (2N, 2N) of the serial chain from per-joint generators.
+
+    Block (j, k) (2 x 2; joints j, k) is gn[j] + geo[j] for j == k,
+    up_l[j]^T up_r[k] for j < k and lo_l[j]^T lo_r[k] for j > k; the
+    generators are (N, 9, 2): six rows for the contact term, three for the
+    geometric stiffness, so the whole matrix is two (2N, 9) x (9, 2N)
+    products. gn (N, 2, 2) is the diagonal of the bending and contact part
+    (whose diagonal scales the Marquardt damping), geo (N, 2, 2) that of the
+    geometric part.
+    """
+
+    gn: jax.Array
+    geo: jax.Array
+    up_l: jax.Array
+    up_r: jax.Array
+    lo_l: jax.Array
+    lo_r: jax.Array
+
+    def matrix(self):
+        """(2N, 2N) the matrix, row and column (joint, angle)."""
+        n, r = self.up_l.shape[:2]
+
+        def rows(t):  # (N, r, 2) -> (2N, r)
+            return jnp.swapaxes(t, 1, 2).reshape(2 * n, r)
+
+        up = rows(self.up_l) @ rows(self.up_r).T
+        lo = rows(self.lo_l) @ rows(self.lo_r).T
+        blocks = jnp.tile((self.gn + self.geo).reshape(2 * n, 2), (1, n))
+        ja = jnp.repeat(jnp.arange(n), 2)
+        return jnp.where(ja[:, None] < ja[None, :], up,
+                         jnp.where(ja[:, None] > ja[None, :], lo, blocks))
+
+    def damped(self, mu):
+        """(2N, 2N) the matrix plus mu |diag(gn)| on its diagonal (Marquardt)."""
+        dg = jnp.abs(jnp.diagonal(self.gn, axis1=-2, axis2=-1)).reshape(-1)
+        return self.matrix() + jnp.diag(mu * dg)
+
+
+def jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> Chain:
+    """dr/dtheta as a ``Chain``: contact (with bending) and geometric stiffness.
+
+    The contact part is bending + sum_m J_m^T C_m J_m with J_m = dp_m/dtheta
+    and C_m = d(k phi^+ n)/dp = k [phi_m > 0] n_m dphi_m^T + k phi_m^+ dn_m
+    (exact for the stencil, so not symmetric). Joint j moves sample m (on
+    element e_m >= j) by J_mj = ([x_j]x - [p_m]x) A_j, so block (j, k) only
+    needs 3x3 suffix sums, over the elements past b = max(j, k), of C,
+    C [p]x, C^T [p]x and [p]x^T C [p]x: rank-6 generators per joint, no
+    (M, 2N, 3) tensor. The geometric part is the closed form
+    A_a^T (S_b - tr S_b I) A_b for a < b (rank 3), its transpose below.
+
+    Args:
+      touching: (M,) bool, the samples whose normal stiffness counts
+        (phi > 0 for the exact Jacobian).
+      dwall: (dn (M, 3, 3) 1/m, dphi (M, 3)) from ``wall.gaps``.
+    """
+    dn, dphi = dwall
+    n = lay.h.shape[0]
+    x = kin.nodes[:-1]
+    axes = kin.axes  # (N, 3, 2)
+    act = touching.astype(phi.dtype) * kc
+    c = (act[:, None, None] * normal[:, :, None] * dphi[:, None, :]
+         + (kc * jnp.maximum(phi, 0.0))[:, None, None] * dn)  # (M, 3, 3)
+    pm = _skew_rows(kin.samples)
+    cp = c @ pm
+    s0, s1, s1b, s2 = (_suffix(t.reshape(n, 2, 3, 3).sum(1))
+                       for t in (c, cp, _t(c) @ pm, _t(pm) @ cp))
+    xk = _skew_rows(x)
+    lj = xk @ axes
+    # j <= k (b = k): A_j^T [X_j^T S0 X_k - X_j^T S1 - S1b^T X_k + S2]_k A_k.
+    upper_l = jnp.concatenate([lj, axes], axis=1)
+    upper_r = jnp.concatenate([(s0 @ xk - s1) @ axes, (s2 - _t(s1b) @ xk) @ axes], axis=1)
+    # j > k (b = j): the same sum with the S of joint j on the left.
+    lower_l = jnp.concatenate([_t(s0) @ lj - s1b @ axes, _t(s2) @ axes - _t(s1) @ lj], axis=1)
+    lower_r = upper_l
+    gn = (lay.stiffness[:, None, None] * jnp.eye(2, dtype=phi.dtype)
+          + _t(upper_l) @ upper_r)
+
+    pw = (kin.samples[:, :, None] * w[:, None, :]).reshape(n, 2, 3, 3).sum(1)
+    fw = w.reshape(n, 2, 3).sum(1)
+    s = _suffix(pw) - x[:, :, None] * _suffix(fw)[:, None, :]  # (N, 3, 3)
+    q = s - jnp.trace(s, axis1=1, axis2=2)[:, None, None] * jnp.eye(3, dtype=s.dtype)
+    qa = q @ axes  # A_a^T Q_b A_b = axes_a^T qa_b
+    geo = 0.5 * (_t(axes) @ qa + _t(qa) @ axes)
+    return Chain(gn=gn, geo=geo,
+                  up_l=jnp.concatenate([upper_l, axes], axis=1),
+                  up_r=jnp.concatenate([upper_r, qa], axis=1),
+                  lo_l=jnp.concatenate([lower_l, qa], axis=1),
+                  lo_r=jnp.concatenate([lower_r, axes], axis=1))
+
+
+@struct.dataclass
+class Eval:
+    """Everything one residual evaluation at (theta, layout) produces.
+
+    kin: ``rod.Kinematics``; phi (M,) m; normal (M, 3); dn (M, 3, 3) 1/m;
+    dphi (M, 3); w (M, 3) N (``_loads``); r (N, 2) N m (``_residual``).
+    """
+
+    kin: rod.Kinematics
+    phi: jax.Array
+    normal: jax.Array
+    dn: jax.Array
+    dphi: jax.Array
+    w: jax.Array
+    r: jax.Array
+
+
+def select(c, a, b):
+    """Pytree ``where``: a where the () bool c holds, else b."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+class Problem:
+    """One solve's fixed data (a plain closure inside one trace, not a pytree)."""
+
+    def __init__(self, model, grid, entry, base, tip_force):
+        self.model, self.grid = model, grid
+        self.entry, self.base, self.tip_force = entry, base, tip_force
+
+    def eval(self, theta, lay) -> Eval:
+        k = rod.forward(theta, lay.h, self.entry, self.base)
+        phi, normal, dn, dphi = gaps(self.grid, k.samples, lay.radius)
+        w = _loads(phi, normal, self.model.contact_stiffness, self.tip_force)
+        return Eval(k, phi, normal, dn, dphi, w, _residual(theta, lay, k, w))
+
+    def energy(self, theta, lay, ev):
+        """() J: bending + contact penalty + tip-load potential energy."""
+        kc = self.model.contact_stiffness
+        bend = 0.5 * jnp.sum(lay.stiffness[:, None] * (theta - lay.rest) ** 2)
+        return (bend + 0.5 * kc * jnp.sum(jnp.maximum(ev.phi, 0.0) ** 2)
+                - jnp.dot(self.tip_force, ev.kin.nodes[-1]))
+
+    def tolerance(self, lay, ev):
+        """() N m: the residual's rounding floor, tol + rtol L sum_m |W_m| + k_c eps |p| L sqrt(n).
+
+        The second term is the rounding of the load moments themselves; the
+        third that of the contact forces: a sample's position is only known
+        to eps |p| (float32 eps 1.2e-7, |p| ~ 0.13 m in world coordinates:
+        ~1.5e-8 m), so its penalty force to k_c eps |p| (3e-4 N) and its
+        moment to L times that, summed over the n touching samples as random
+        errors. Without it a robot leaning on the wall at one sample could
+        stall at max |r| ~ 2e-5 N m, where no step lowers the energy or |r|
+        in float32, and run out of iterations one ulp from equilibrium.
+        """
+        w, kc = ev.w, self.model.contact_stiffness
+        length = lay.arc[-1]
+        scale = length * jnp.sum(jnp.sqrt(jnp.sum(w * w, axis=-1)))
+        touching = jnp.sum((ev.phi > 0.0).astype(w.dtype))
+        position = jnp.finfo(w.dtype).eps * jnp.max(jnp.abs(ev.kin.samples))
+        floor = kc * position * length * jnp.sqrt(touching)
+        return self.model.tol + self.model.rtol * scale + floor
+
+    def converged(self, lay, ev):
+        """(() bool residual under tolerance, () max |r| N m, () largest contact force N)."""
+        res = jnp.max(jnp.abs(ev.r))
+        fmax = jnp.max(self.model.contact_stiffness * jnp.maximum(ev.phi, 0.0))
+        return res <= self.tolerance(lay, ev), res, fmax
+
+    def direction(self, theta, lay, ev, mu):
+        """(N, 2) rad: the Levenberg-Marquardt-damped Newton step, capped per joint."""
+        model = self.model
+        ch = jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                      ev.w, model.contact_stiffness)
+        d = jnp.linalg.solve(ch.damped(mu), -ev.r.reshape(-1)).reshape(theta.shape)
+        d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
+        big = jnp.max(jnp.abs(d))
+        return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
+
+    def line_search(self, theta, lay, ev, d, mu, restart, restart_lay, do_restart):
+        """Take the step d by a two-point line search, or restart.
+
+        Returns (theta', its ``Eval``, next damping). The longest step that
+        lowers the potential energy (Armijo) is taken, else the one that lowers
+        |r|^2 most; if none does, theta stays and the damping grows tenfold.
+        Where ``do_restart`` (() bool) holds, theta' is ``restart`` (N, 2) on
+        ``restart_lay`` instead: it takes the first trial's evaluation, since
+        under vmap every evaluation is paid for anyway.
+        """
+        # The last trial is the step to just past the first wall contact the
+        # linearised step would make (a free sample's stiffness is not in
+        # the Jacobian, so a full step drives it through the wall); without
+        # one it is the shortest of _ALPHAS.
+        rise = predicted_gap(ev.kin, ev.phi, ev.dphi, d) - ev.phi
+        hits = (ev.phi <= 0.0) & (ev.phi + rise > 0.0)
+        onset = jnp.min(jnp.where(hits, -ev.phi / jnp.where(hits, rise, 1.0), 1.0))
+        a_last = jnp.where(jnp.any(hits), jnp.clip(1.1 * onset, 0.01, 1.0), _ALPHAS[-1])
+        alphas = jnp.asarray(_ALPHAS[:-1], theta.dtype)
+        alphas = jnp.concatenate([alphas, a_last[None].astype(theta.dtype)])
+        trials = [theta + alphas[i] * d for i in range(len(_ALPHAS))]
+        first = jnp.where(do_restart, restart, trials[0])
+        evals = ([self.eval(first, select(do_restart, restart_lay, lay))]
+                 + [self.eval(t, lay) for t in trials[1:]])
+        restart_ev = evals[0]
+        merits = jnp.stack([jnp.sum(e.r ** 2) for e in evals])
+        energies = jnp.stack([self.energy(t, lay, e) for t, e in zip(trials, evals, strict=True)])
+        # Penalty contact makes r only C0, so |r|^2 can rise along a good
+        # Newton step that closes a contact; the energy is C1 and falls along
+        # any descent step. Take the longest step that lowers the energy
+        # (Armijo), else the best step that lowers |r|^2 (the energy stops
+        # resolving changes in float32 close to the root).
+        rv = ev.r.reshape(-1)
+        e0 = self.energy(theta, lay, ev)
+        slope = jnp.sum(rv * d.reshape(-1))
+        armijo = (energies <= e0 + 1e-4 * alphas * slope) & (slope < 0)
+        by_merit = jnp.argmin(merits)
+        longest = jnp.argmax(jnp.where(armijo, alphas, -1.0))
+        pick = jnp.where(jnp.any(armijo), longest, by_merit)
+        accept = jnp.any(armijo) | (merits[by_merit] < jnp.sum(rv * rv))
+        new_theta, new_ev = trials[-1], evals[-1]
+        for i in range(len(_ALPHAS) - 2, -1, -1):
+            new_theta = jnp.where(pick == i, trials[i], new_theta)
+            new_ev = select(pick == i, evals[i], new_ev)
+        mu_next = jnp.where(accept, jnp.where(pick == 0, mu * 0.1, mu), mu * 10.0)
+        theta_next = jnp.where(do_restart, restart, jnp.where(accept, new_theta, theta))
+        ev_next = select(do_restart, restart_ev, select(accept, new_ev, ev))
+        mu_next = jnp.where(do_restart, MU_START, jnp.clip(mu_next, MU_MIN, MU_MAX))
+        return theta_next, ev_next, mu_next.astype(mu.dtype)
+
+
+def predicted_gap(kin, phi, dphi, d):
+    """(M,) m: phi after the step d, linearised: phi + dphi . dp_m(d).
+
+    Joint j turns everything past it about the world axis w_j = A_j d_j
+    through x_j, so sample m on element e moves by
+    (sum_{j<=e} w_j) x p_m - sum_{j<=e} w_j x x_j (prefix sums, O(N)).
+    """
+    om = jnp.einsum("jip,jp->ji", kin.axes, d)
+    big = jnp.repeat(jnp.cumsum(om, 0), 2, axis=0)
+    gam = jnp.repeat(jnp.cumsum(jnp.cross(om, kin.nodes[:-1]), 0), 2, axis=0)
+    dp = jnp.cross(big, kin.samples) - gam
+    return phi + jnp.sum(dphi * dp, axis=-1)
