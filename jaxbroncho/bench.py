@@ -133,7 +133,10 @@ def bench_physics(args) -> dict:
     (so the robots are inside the airway, many of them touching the wall).
     Peer: ``physics.peer``, one catheter on one thread, each env step = one
     action + 200 implicit 1 ms MuJoCo steps (run to rest), timed over the same
-    number of actions. ``--stages`` adds ``stages_us_per_robot``, the median
+    number of actions. ``--n-sheath`` / ``--n-endo`` set the element counts
+    (default ``RobotConfig``'s 20 and 12; the peer gets the same number of
+    segments), the discretisation's speed against its accuracy (docs/physics.md).
+    ``--stages`` adds ``stages_us_per_robot``, the median
     time of each solver stage on the final states (``physics_stages``).
     """
     from jaxbroncho.physics import RobotConfig, init_state, make_model, step
@@ -143,7 +146,8 @@ def bench_physics(args) -> dict:
 
     grid, entry, entry_dir, name = default_airway()
     grid = contact_field(grid)  # baked once per airway, outside the timing
-    cfg = RobotConfig()
+    cfg = RobotConfig(**{k: v for k, v in (("n_sheath", args.n_sheath),
+                                           ("n_endo", args.n_endo)) if v is not None})
     model = make_model(cfg)
     s0 = jax.jit(init_state)(model, grid, entry, entry_dir)
     states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (args.batch,) + x.shape), s0)
@@ -185,6 +189,7 @@ def bench_physics(args) -> dict:
         "peer_per_s": peer["peer_per_s"],
         "ratio": per_s / peer["peer_per_s"],
         "airway": name,
+        "elements": [cfg.n_sheath, cfg.n_endo],
         "steps": args.steps,
         "warmup_steps": args.warmup,
         "in_contact_fraction": in_contact,
@@ -221,17 +226,41 @@ def bench_env(args) -> dict:
 COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env}
 
 
+def _count(lo: int):
+    """An argparse type: an int >= ``lo``, refused with its bound before anything runs."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"{value} must be >= {lo}")
+        return value
+
+    return parse
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=sorted(COMMANDS))
-    ap.add_argument("--batch", type=int, default=1024)
-    ap.add_argument("--steps", type=int, default=5, help="timed env steps (physics)")
-    ap.add_argument("--warmup", type=int, default=20,
+    ap.add_argument("--batch", type=_count(1), default=1024)
+    ap.add_argument("--steps", type=_count(1), default=5, help="timed env steps (physics)")
+    ap.add_argument("--warmup", type=_count(0), default=20,
                     help="untimed env steps before timing (physics)")
+    ap.add_argument("--n-sheath", type=_count(1), default=None,
+                    help="physics: sheath elements (default RobotConfig's, 20)")
+    ap.add_argument("--n-endo", type=_count(1), default=None,
+                    help="physics: endoscope elements (default RobotConfig's, 12)")
     ap.add_argument("--stages", action="store_true",
                     help="physics: also time each solver stage (~2 min more)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
+    physics_only = [f for f, v in (("--n-sheath", args.n_sheath), ("--n-endo", args.n_endo),
+                                   ("--stages", args.stages or None)) if v is not None]
+    if args.what != "physics" and physics_only:
+        verb = "apply" if len(physics_only) > 1 else "applies"
+        ap.error(f"{', '.join(physics_only)} only {verb} to 'physics', not {args.what!r}")
     out = COMMANDS[args.what](args)
     if not args.json:
         for k, v in out.items():

@@ -1,0 +1,21 @@
+"""The bench's command line refuses bad arguments before it builds or compiles anything."""
+
+import pytest
+
+from jaxbroncho import bench
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["physics", "--batch", "0"], "--batch: 0 must be >= 1"),
+    (["physics", "--steps", "-2"], "--steps: -2 must be >= 1"),
+    (["physics", "--n-endo", "two"], "--n-endo: 'two' is not an integer"),
+    (["render", "--n-sheath", "10"], "--n-sheath only applies to 'physics', not 'render'"),
+    (["env", "--stages"], "--stages only applies to 'physics', not 'env'"),
+    (["env", "--n-sheath", "8", "--n-endo", "4"], "--n-sheath, --n-endo only apply to"),
+    (["tensile"], "invalid choice: 'tensile'"),
+])
+def test_bad_arguments_are_refused_with_their_name(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        bench.main(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
