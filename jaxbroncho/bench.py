@@ -245,9 +245,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=sorted(COMMANDS))
     ap.add_argument("--batch", type=_count(1), default=1024)
-    ap.add_argument("--steps", type=_count(1), default=5, help="timed env steps (physics)")
-    ap.add_argument("--warmup", type=_count(0), default=20,
-                    help="untimed env steps before timing (physics)")
+    ap.add_argument("--steps", type=_count(1), default=5, help="timed env steps (physics, env)")
+    ap.add_argument("--warmup", type=_count(0), default=None,
+                    help="physics: untimed env steps before timing (default 20)")
     ap.add_argument("--n-sheath", type=_count(1), default=None,
                     help="physics: sheath elements (default RobotConfig's, 20)")
     ap.add_argument("--n-endo", type=_count(1), default=None,
@@ -256,11 +256,14 @@ def main(argv=None):
                     help="physics: also time each solver stage (~2 min more)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
-    physics_only = [f for f, v in (("--n-sheath", args.n_sheath), ("--n-endo", args.n_endo),
-                                   ("--stages", args.stages or None)) if v is not None]
+    given = {"--warmup": args.warmup is not None, "--n-sheath": args.n_sheath is not None,
+             "--n-endo": args.n_endo is not None, "--stages": args.stages}
+    physics_only = [flag for flag, on in given.items() if on]
     if args.what != "physics" and physics_only:
         verb = "apply" if len(physics_only) > 1 else "applies"
         ap.error(f"{', '.join(physics_only)} only {verb} to 'physics', not {args.what!r}")
+    if args.warmup is None:
+        args.warmup = 20
     out = COMMANDS[args.what](args)
     if not args.json:
         for k, v in out.items():

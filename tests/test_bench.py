@@ -11,6 +11,7 @@ from jaxbroncho import bench
     (["physics", "--n-endo", "two"], "--n-endo: 'two' is not an integer"),
     (["render", "--n-sheath", "10"], "--n-sheath only applies to 'physics', not 'render'"),
     (["env", "--stages"], "--stages only applies to 'physics', not 'env'"),
+    (["render", "--warmup", "3"], "--warmup only applies to 'physics', not 'render'"),
     (["env", "--n-sheath", "8", "--n-endo", "4"], "--n-sheath, --n-endo only apply to"),
     (["tensile"], "invalid choice: 'tensile'"),
 ])
