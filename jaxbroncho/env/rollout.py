@@ -111,6 +111,17 @@ def _run(env, step, state, key, log, record=False, progress=True, branch_generat
     return state, branch, trace
 
 
+def run_episodes(env, step, state, key, log, record=False, progress=True, desc="rollout"):
+    """Step a batch of episodes with ``step(state, keys (n, 2)) -> (state, action (n,))``
+    (finished episodes must stay as they ended) until all are done.
+
+    For policies other than the scripted ones (the trained agent). ``log``
+    as in ``_run``. Returns (final state, trace of episode 0 when ``record``).
+    """
+    state, _, trace = _run(env, step, state, key, log, record, progress, desc=desc)
+    return state, trace
+
+
 def reset_keys(seed: int, trials: int) -> jax.Array:
     """The (trials, 2) reset keys ``run_trials`` uses for ``seed``."""
     _, k_reset = jax.random.split(jax.random.PRNGKey(seed))

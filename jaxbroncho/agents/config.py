@@ -1,0 +1,263 @@
+"""Typed configuration of the BronchoCopilot agent and its three training stages.
+
+Frozen dataclasses validated once at construction (``ValueError`` naming the
+field). Presets: ``small`` (the 2-core CPU default), ``paper`` (the paper's
+sizes: ResNet34-sized encoder, 5 x 256 actor and critic, ~30,000 images) and
+``tiny`` (tests). Knows nothing of the environment's internals: the env part
+is only the settings ``train`` passes to ``EnvConfig``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+FUSIONS = ("cross_attention", "concat", "sum")
+MODALITIES = ("both", "vision", "proprio")  # "vision": w/o P; "proprio": w/o V
+PRESETS = ("small", "paper", "tiny")
+
+
+def _check(cls: str, name: str, value, lo, hi, kind=(int, float)):
+    if isinstance(value, bool) or not isinstance(value, kind) or (
+        isinstance(value, float) and math.isnan(value)
+    ):
+        raise ValueError(f"{cls}.{name} must be a {kind}, got {value!r}")
+    if not lo <= value <= hi:
+        raise ValueError(f"{cls}.{name} = {value!r} is out of range [{lo}, {hi}]")
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """The state-representation model (paper Fig. 3, stages I and II).
+
+    channels: output channels of the CNN's stages; each stage halves the
+      resolution with a strided ResNet basic block [-].
+    blocks: ResNet basic blocks per stage (the first one strided); the
+      ``paper`` preset's (3, 4, 6, 3) over four stages is ResNet34's layout.
+    embed: d, the width of r_image, r_proprio and the fused state [-].
+    proprio_hidden: hidden widths of the proprioceptive autoencoder's MLP.
+    heads: attention heads of the cross-attention fusion (embed % heads == 0).
+    fusion: 'cross_attention' (Eq. 8, default), 'concat' (2 d) or 'sum'.
+    modality: 'both'; 'vision' (the w/o P ablation) or 'proprio' (w/o V).
+    """
+
+    channels: tuple[int, ...] = (16, 32, 32)
+    blocks: tuple[int, ...] = (1, 1, 1)
+    embed: int = 64
+    proprio_hidden: tuple[int, ...] = (128,)
+    heads: int = 4
+    fusion: str = "cross_attention"
+    modality: str = "both"
+
+    def __post_init__(self):
+        c = "EncoderConfig"
+        if not self.channels or len(self.channels) != len(self.blocks):
+            raise ValueError(f"{c}.channels and .blocks must be non-empty and of one length, "
+                             f"got {self.channels!r} and {self.blocks!r}")
+        for v in (*self.channels, *self.proprio_hidden):
+            _check(c, "channels/proprio_hidden", v, 1, 4096, int)
+        for v in self.blocks:
+            _check(c, "blocks", v, 1, 64, int)
+        _check(c, "embed", self.embed, 2, 4096, int)
+        _check(c, "heads", self.heads, 1, 64, int)
+        if self.embed % self.heads:
+            raise ValueError(f"{c}.embed = {self.embed} is not divisible by heads = {self.heads}")
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"{c}.fusion {self.fusion!r} unknown; use one of {FUSIONS}")
+        if self.modality not in MODALITIES:
+            raise ValueError(f"{c}.modality {self.modality!r} unknown; use one of {MODALITIES}")
+
+    @property
+    def state_size(self) -> int:
+        """Width of the state vector the actor and critic read."""
+        both = self.modality == "both"
+        return 2 * self.embed if both and self.fusion == "concat" else self.embed
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """Stage I data and the stage I and II reconstruction training.
+
+    samples: frame triples in the stage I dataset (the paper: ~30,000).
+    collect_envs: environments stepped side by side while collecting.
+    episode_steps: steps per collected episode before all are reset [actions].
+    noise: probability of a random action in the collecting explorer [-].
+    epochs_stage1, epochs_stage2: passes over the dataset (the paper: 50).
+    batch: minibatch size; lr: Adam learning rate.
+    """
+
+    samples: int = 4096
+    collect_envs: int = 64
+    episode_steps: int = 96
+    noise: float = 0.35
+    epochs_stage1: int = 8
+    epochs_stage2: int = 4
+    batch: int = 64
+    lr: float = 1e-3
+
+    def __post_init__(self):
+        c = "PretrainConfig"
+        _check(c, "samples", self.samples, 16, 10_000_000, int)
+        _check(c, "collect_envs", self.collect_envs, 1, 65_536, int)
+        _check(c, "episode_steps", self.episode_steps, 2, 100_000, int)
+        _check(c, "noise", self.noise, 0.0, 1.0)
+        _check(c, "epochs_stage1", self.epochs_stage1, 0, 10_000, int)
+        _check(c, "epochs_stage2", self.epochs_stage2, 0, 10_000, int)
+        _check(c, "batch", self.batch, 1, self.samples, int)
+        _check(c, "lr", self.lr, 1e-8, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Stage III: PPO (clipped objective, value loss c1, entropy bonus c2, GAE).
+
+    num_envs: environments in the vmapped rollout.
+    rollout_steps: T, steps per env per update (the batch is num_envs x T).
+    total_env_steps: training budget [env steps, all envs together].
+    epochs, minibatches: SGD passes over a rollout and its split.
+    gamma, gae_lambda: discount and GAE's lambda.
+    clip: epsilon of the clipped ratio; c1, c2: value and entropy weights.
+    lr: actor-critic Adam learning rate; encoder_lr: the stage I/II
+      encoder's, fine-tuned by the RL gradients (the paper's stage III).
+    freeze_encoder: train the actor and critic only (the paper's transfer mode).
+    max_grad_norm: global gradient-norm clip.
+    hidden, layers: actor and critic MLPs (the paper: 5 x 256, Tanh, Kaiming).
+    """
+
+    num_envs: int = 32
+    rollout_steps: int = 32
+    total_env_steps: int = 200_000
+    epochs: int = 4
+    minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    c1: float = 0.5
+    c2: float = 0.01
+    lr: float = 3e-4
+    encoder_lr: float = 1e-4
+    freeze_encoder: bool = False
+    max_grad_norm: float = 0.5
+    hidden: int = 256
+    layers: int = 5
+
+    def __post_init__(self):
+        c = "PPOConfig"
+        _check(c, "num_envs", self.num_envs, 1, 1_000_000, int)
+        _check(c, "rollout_steps", self.rollout_steps, 1, 100_000, int)
+        _check(c, "total_env_steps", self.total_env_steps, 1, 10**12, int)
+        _check(c, "epochs", self.epochs, 1, 1000, int)
+        _check(c, "minibatches", self.minibatches, 1, 100_000, int)
+        if (self.num_envs * self.rollout_steps) % self.minibatches:
+            raise ValueError(f"{c}: num_envs x rollout_steps = "
+                             f"{self.num_envs * self.rollout_steps} is not divisible by "
+                             f"minibatches = {self.minibatches}")
+        _check(c, "gamma", self.gamma, 0.0, 1.0)
+        _check(c, "gae_lambda", self.gae_lambda, 0.0, 1.0)
+        _check(c, "clip", self.clip, 1e-4, 1.0)
+        _check(c, "c1", self.c1, 0.0, 100.0)
+        _check(c, "c2", self.c2, 0.0, 100.0)
+        _check(c, "lr", self.lr, 1e-8, 1.0)
+        _check(c, "encoder_lr", self.encoder_lr, 0.0, 1.0)
+        if not isinstance(self.freeze_encoder, bool):
+            raise ValueError(f"{c}.freeze_encoder must be a bool, got {self.freeze_encoder!r}")
+        _check(c, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
+        _check(c, "hidden", self.hidden, 1, 65_536, int)
+        _check(c, "layers", self.layers, 1, 64, int)
+
+    @property
+    def updates(self) -> int:
+        """PPO updates the budget buys (at least one)."""
+        return max(1, self.total_env_steps // (self.num_envs * self.rollout_steps))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A whole training run: environment settings, the three stages, evaluation.
+
+    case, task: the airway case and the task (``EnvConfig``).
+    image_size: camera resolution [px]; n_backbone: backbone points B_1..B_n.
+    max_actions: episode limit [actions] (the paper: 500 in evaluation).
+    eval_trials: evaluation episodes (the paper: 80).
+    reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
+      jitter fields at their defaults) in training and evaluation.
+    log_every: updates between logged scalars and checkpoints.
+    """
+
+    preset: str = "small"
+    case: str = "default"
+    task: str = "UL5"
+    image_size: int = 32
+    n_backbone: int = 16
+    max_actions: int = 500
+    eval_trials: int = 80
+    seed: int = 0
+    log_every: int = 5
+    encoder: EncoderConfig = EncoderConfig()
+    pretrain: PretrainConfig = PretrainConfig()
+    ppo: PPOConfig = PPOConfig()
+
+    def __post_init__(self):
+        c = "TrainConfig"
+        if self.preset not in PRESETS:
+            raise ValueError(f"{c}.preset {self.preset!r} unknown; use one of {PRESETS}")
+        _check(c, "image_size", self.image_size, 8, 1024, int)
+        scale = 2 ** len(self.encoder.channels)
+        if self.image_size % scale:
+            raise ValueError(f"{c}.image_size = {self.image_size} must be divisible by "
+                             f"2^{len(self.encoder.channels)} = {scale} (one halving per "
+                             "CNN stage)")
+        _check(c, "n_backbone", self.n_backbone, 3, 256, int)
+        _check(c, "max_actions", self.max_actions, 1, 100_000, int)
+        _check(c, "eval_trials", self.eval_trials, 1, 100_000, int)
+        _check(c, "seed", self.seed, 0, 2**31 - 1, int)
+        _check(c, "log_every", self.log_every, 1, 10**9, int)
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def preset(name: str, **changes) -> TrainConfig:
+    """The named preset with ``changes`` applied (``ValueError`` for an unknown name)."""
+    if name == "small":
+        cfg = TrainConfig()
+    elif name == "paper":
+        cfg = TrainConfig(
+            preset="paper", image_size=128, eval_trials=80,
+            encoder=EncoderConfig(channels=(64, 128, 256, 512), blocks=(3, 4, 6, 3)),
+            pretrain=PretrainConfig(samples=30_000, collect_envs=256, epochs_stage1=50,
+                                    epochs_stage2=50),
+            ppo=PPOConfig(num_envs=256, rollout_steps=64, total_env_steps=500_000,
+                          minibatches=8),
+        )
+    elif name == "tiny":
+        cfg = TrainConfig(
+            preset="tiny", image_size=16, n_backbone=8, max_actions=20, eval_trials=4,
+            log_every=1,
+            encoder=EncoderConfig(channels=(8, 8), blocks=(1, 1), embed=16,
+                                  proprio_hidden=(32,), heads=2),
+            pretrain=PretrainConfig(samples=64, collect_envs=8, episode_steps=8,
+                                    epochs_stage1=2, epochs_stage2=2, batch=16),
+            ppo=PPOConfig(num_envs=4, rollout_steps=8, total_env_steps=64, epochs=2,
+                          minibatches=2, hidden=32, layers=2),
+        )
+    else:
+        raise ValueError(f"unknown preset {name!r}; use one of {', '.join(PRESETS)}")
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
+def from_dict(d: dict) -> TrainConfig:
+    """Inverse of ``TrainConfig.to_dict`` (tuples restored)."""
+    def tup(x):
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
+
+    d = dict(d)
+    return TrainConfig(
+        **{k: v for k, v in d.items() if k not in ("encoder", "pretrain", "ppo")},
+        encoder=EncoderConfig(**tup(d["encoder"])),
+        pretrain=PretrainConfig(**tup(d["pretrain"])),
+        ppo=PPOConfig(**tup(d["ppo"])),
+    )

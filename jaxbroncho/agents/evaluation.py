@@ -1,0 +1,60 @@
+"""Evaluation of a trained agent: the paper's metrics over N randomised trials.
+
+Each trial is one episode from its own reset key (the env's reset jitter and
+stiffness jitter make them differ), run to success, an exit or
+``max_actions``; the greedy policy takes the most probable action, the
+sampled one draws from the policy. Metrics as ``env.rollout.summarise``: SR,
+NA and TL over the successful trials, F max and F mean over all.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbroncho.agents.data import Normaliser
+from jaxbroncho.agents.networks import Agent
+from jaxbroncho.agents.ppo import policy_apply
+from jaxbroncho.env.rollout import reset_keys, run_episodes, summarise
+
+
+def make_step(env, agent: Agent, greedy: bool):
+    """jit: (params, norm, state (n, ...), keys (n, 2)) -> (state, action (n,)); done stay."""
+
+    def step(params, norm, state, keys):
+        logits, _ = policy_apply(agent, params, norm, state.obs)
+        sampled = jax.vmap(jax.random.categorical)(keys, logits)
+        action = jnp.argmax(logits, axis=-1) if greedy else sampled
+        nxt = jax.vmap(env.step)(state, action)
+        done = state.done > 0
+
+        def keep(a, b):
+            return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
+
+        return jax.tree.map(keep, state, nxt), action
+
+    return jax.jit(step)
+
+
+def evaluate(env, agent: Agent, params, norm: Normaliser, trials: int, greedy: bool = True,
+             seed: int = 0, record: bool = False, progress: bool = True):
+    """Run ``trials`` episodes; returns (summary dict, per-trial metrics, trace of trial 0).
+
+    The summary has ``success_rate``, ``mean_actions`` (NA), ``tl``, ``f_max``,
+    ``f_mean`` (N), ``generation_reached``, ``exits`` and ``trials``.
+    """
+    if trials < 1:
+        raise ValueError(f"trials = {trials}: evaluate at least one episode")
+    f = make_step(env, agent, greedy)
+
+    def step(state, keys):
+        return f(params, norm, state, keys)
+
+    state = jax.jit(jax.vmap(env.reset))(reset_keys(seed, trials))
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
+    log = np.full((trials, env.config.max_actions), -1, np.int32)
+    state, trace = run_episodes(env, step, state, key, log, record=record, progress=progress,
+                                desc="eval greedy" if greedy else "eval sampled")
+    metrics = {k: np.array(v) for k, v in state.metrics.items()}
+    return summarise(metrics), metrics, trace

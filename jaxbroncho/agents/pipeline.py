@@ -1,0 +1,263 @@
+"""The whole training pipeline: stage I data and pretraining, stage II fusion, stage III PPO.
+
+``Run`` builds the env and the agent from one ``TrainConfig`` and runs the
+stages; ``jaxbroncho.train`` is its command line. Artefacts under ``logdir``:
+
+  dataset.npz           the stage I dataset (reused when present)
+  encoder/              orbax: the agent's params and the normaliser after stage II
+  checkpoints/          orbax ``CheckpointManager``: the PPO ``TrainState``
+  metrics.csv, events.* the scalars per logged update (CSV and TensorBoard)
+  learning_curve.png    success rate and return against env steps
+  stages.json           the stage I and II losses per epoch
+
+It never writes a checkpoint with non-finite parameters: a PPO update that
+produces one stops the run with an error instead.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbroncho.agents import checkpoint as ckpt
+from jaxbroncho.agents import pretrain
+from jaxbroncho.agents.config import TrainConfig
+from jaxbroncho.agents.data import Dataset, Normaliser, collect
+from jaxbroncho.agents.networks import Agent
+from jaxbroncho.agents.ppo import TrainState, make_optimizer, make_update
+
+STAGES = ("all", "1", "2", "3", "eval")
+
+
+def make_env(cfg: TrainConfig, airway=None):
+    """The ``BronchoEnv`` of a config (the camera at ``cfg.image_size``)."""
+    from jaxbroncho.env import BronchoEnv, EnvConfig
+
+    env_cfg = EnvConfig(case=cfg.case, task=cfg.task, image_size=cfg.image_size,
+                        n_backbone=cfg.n_backbone, max_actions=cfg.max_actions)
+    return BronchoEnv(env_cfg, airway=airway)
+
+
+def make_agent(cfg: TrainConfig) -> Agent:
+    return Agent(cfg.encoder, cfg.image_size, 3 * cfg.n_backbone, hidden=cfg.ppo.hidden,
+                 layers=cfg.ppo.layers)
+
+
+def init_params(agent: Agent, cfg: TrainConfig, key):
+    frames = jnp.zeros((1, 3, cfg.image_size, cfg.image_size, 3), jnp.uint8)
+    proprio = jnp.zeros((1, 3 * cfg.n_backbone), jnp.float32)
+    return agent.init(key, frames, proprio, method=Agent.initialise)
+
+
+def _all_finite(tree) -> bool:
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree)
+               if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating))
+
+
+class Logger:
+    """Scalars to ``metrics.csv`` and TensorBoard event files under ``logdir``."""
+
+    def __init__(self, logdir: Path, resume: bool):
+        from tensorboardX import SummaryWriter
+
+        self.path = logdir / "metrics.csv"
+        self.writer = SummaryWriter(str(logdir))
+        self.fields: list[str] | None = None
+        if resume and self.path.exists():
+            with self.path.open() as f:
+                self.fields = next(csv.reader(f), None)
+
+    def log(self, row: dict) -> None:
+        step = int(row["env_steps"])
+        for k, v in row.items():
+            if k not in ("update", "env_steps") and v is not None and math.isfinite(v):
+                self.writer.add_scalar(k, v, step)
+        if self.fields is None:
+            self.fields = list(row)
+            with self.path.open("w", newline="") as f:
+                csv.writer(f).writerow(self.fields)
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerow(["" if row.get(k) is None else row.get(k)
+                                    for k in self.fields])
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def plot_curves(csv_path: Path, out: Path, title: str) -> None:
+    """Success rate and mean episode return of the training episodes against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with csv_path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    x = np.array([float(r["env_steps"]) for r in rows])
+
+    def col(name):
+        return np.array([float(r[name]) if r.get(name) not in ("", None) else np.nan
+                         for r in rows])
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    axes[0].plot(x, col("train/success_rate"), ".-")
+    axes[0].set_ylabel("success rate (training episodes)")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].plot(x, col("train/return"), ".-")
+    axes[1].set_ylabel("mean episode return")
+    for ax in axes:
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+class Run:
+    """One training run of ``cfg`` under ``logdir`` (see the module docstring)."""
+
+    def __init__(self, cfg: TrainConfig, logdir: str | Path, progress: bool = True,
+                 airway=None):
+        self.cfg, self.logdir, self.progress = cfg, Path(logdir), progress
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        self.env = make_env(cfg, airway)
+        self.agent = make_agent(cfg)
+        self.key = jax.random.PRNGKey(cfg.seed)
+
+    # -- stages I and II -------------------------------------------------------
+    def dataset(self) -> Dataset:
+        path = self.logdir / "dataset.npz"
+        if path.exists():
+            data = Dataset.load(path)
+            if data.size == self.cfg.pretrain.samples:
+                return data
+        p = self.cfg.pretrain
+        data = collect(self.env, p.samples, p.collect_envs, p.episode_steps, p.noise,
+                       jax.random.fold_in(self.key, 1), self.progress)
+        data.save(path)
+        return data
+
+    def pretrain(self, stages=("1", "2")) -> tuple[dict, Normaliser, dict]:
+        """Stages I and II; returns (params, normaliser, losses per stage and epoch)."""
+        p = self.cfg.pretrain
+        data = self.dataset()
+        norm = Normaliser.fit(data.proprio)
+        params = init_params(self.agent, self.cfg, jax.random.fold_in(self.key, 2))
+        losses = {}
+        if "1" in stages:
+            losses["stage1_before"] = pretrain.evaluate_loss(
+                self.agent, params, norm, data, pretrain.stage1_loss)
+            params, losses["stage1"] = pretrain.fit(
+                self.agent, params, norm, data, pretrain.stage1_loss, pretrain.stage1_trained,
+                p.epochs_stage1, p.batch, p.lr, jax.random.fold_in(self.key, 3), "stage I",
+                self.progress)
+        if "2" in stages and pretrain.has_stage2(self.agent):
+            losses["stage2_before"] = pretrain.evaluate_loss(
+                self.agent, params, norm, data, pretrain.stage2_loss)
+            params, losses["stage2"] = pretrain.fit(
+                self.agent, params, norm, data, pretrain.stage2_loss, pretrain.stage2_trained,
+                p.epochs_stage2, p.batch, p.lr, jax.random.fold_in(self.key, 4), "stage II",
+                self.progress)
+        self.save_encoder(params, norm)
+        (self.logdir / "stages.json").write_text(json.dumps(losses, indent=1))
+        return params, norm, losses
+
+    def save_encoder(self, params, norm: Normaliser) -> None:
+        import orbax.checkpoint as ocp
+
+        path = (self.logdir / "encoder").absolute()
+        with ocp.StandardCheckpointer() as c:
+            c.save(path, {"params": params, "norm": norm}, force=True)
+
+    def load_encoder(self):
+        import orbax.checkpoint as ocp
+
+        path = (self.logdir / "encoder").absolute()
+        if not path.exists():
+            return None
+        template = {"params": init_params(self.agent, self.cfg, jax.random.PRNGKey(0)),
+                    "norm": Normaliser(jnp.zeros(3 * self.cfg.n_backbone),
+                                       jnp.ones(3 * self.cfg.n_backbone))}
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        with ocp.StandardCheckpointer() as c:
+            out = c.restore(path, abstract)
+        return out["params"], out["norm"]
+
+    # -- stage III -------------------------------------------------------------
+    def wrapper(self):
+        from jaxbroncho.env.wrappers import CachedAutoReset
+
+        return CachedAutoReset(self.env)
+
+    def init_train_state(self, params, norm) -> TrainState:
+        c = self.cfg.ppo
+        tx = make_optimizer(c, params)
+        k_env, k_run = jax.random.split(jax.random.fold_in(self.key, 5))
+        env_state = jax.jit(self.wrapper().reset)(jax.random.split(k_env, c.num_envs))
+        return TrainState(params=params, opt_state=tx.init(params), env_state=env_state,
+                          norm=norm, key=k_run, update=jnp.zeros((), jnp.int32),
+                          env_steps=jnp.zeros((), jnp.int32),
+                          ep_return=jnp.zeros(c.num_envs, jnp.float32))
+
+    def train(self, params, norm, resume: bool = False, max_updates: int | None = None):
+        """Stage III; returns the final ``TrainState`` (checkpointed every ``log_every``)."""
+        from tqdm import tqdm
+
+        c = self.cfg.ppo
+        ts = self.init_train_state(params, norm)
+        mgr = ckpt.manager(self.logdir)
+        if resume and mgr.latest_step() is not None:
+            ts = ckpt.restore(mgr, mgr.latest_step(), ts)
+        tx = make_optimizer(c, params)
+        update = jax.jit(make_update(self.agent, self.wrapper(), c, tx))
+        logger = Logger(self.logdir, resume)
+        total = c.updates
+        start = int(ts.update)
+        stop = total if max_updates is None else min(total, start + max_updates)
+        bar = tqdm(total=total, initial=start, desc="stage III PPO", disable=not self.progress,
+                   unit="update")
+        window = {"episodes": 0.0, "success": 0.0, "return_sum": 0.0, "length_sum": 0.0}
+        t0 = time.perf_counter()
+        for u in range(start, stop):
+            ts, m = update(ts)
+            m = jax.device_get(m)
+            for k in window:
+                window[k] += float(m[k])
+            bar.update(1)
+            n = window["episodes"]
+            if n:
+                bar.set_postfix(sr=f"{window['success'] / n:.2f}",
+                                ret=f"{window['return_sum'] / n:.1f}", eps=int(n))
+            if (u + 1) % self.cfg.log_every == 0 or u + 1 == stop:
+                if not _all_finite(ts.params):
+                    raise FloatingPointError(
+                        f"update {u + 1}: the PPO update produced non-finite parameters; "
+                        "the last checkpoint is left as it was")
+                row = {"update": u + 1, "env_steps": int(ts.env_steps),
+                       "wall_s": time.perf_counter() - t0,
+                       "train/episodes": n,
+                       "train/success_rate": window["success"] / n if n else None,
+                       "train/return": window["return_sum"] / n if n else None,
+                       "train/episode_length": window["length_sum"] / n if n else None,
+                       "rollout/reward": float(m["rollout/reward"]),
+                       **{k: float(v) for k, v in m.items() if k.startswith("loss/")},
+                       "grad_norm": float(m["grad_norm"])}
+                logger.log(row)
+                ckpt.save(mgr, u + 1, ts, self.cfg)
+                window = dict.fromkeys(window, 0.0)
+        bar.close()
+        logger.close()
+        if (self.logdir / "metrics.csv").exists():
+            plot_curves(self.logdir / "metrics.csv", self.logdir / "learning_curve.png",
+                        f"BronchoCopilot PPO, {self.cfg.task} ({self.cfg.preset})")
+        return ts

@@ -1,0 +1,199 @@
+"""Stage III: PPO with a categorical policy, fine-tuning the stage I/II encoder.
+
+PureJaxRL style: ``make_update`` returns one pure function
+``update(TrainState) -> (TrainState, metrics)`` holding the vmapped rollout
+(``lax.scan`` over ``rollout_steps`` env steps), GAE and ``epochs`` x
+``minibatches`` of SGD (``lax.scan``); the trainer jits it once. From Brax's
+PPO: GAE that separates termination from truncation (a truncated episode,
+the time limit or a numerical failure, bootstraps from V of its last
+observation) and one loss function written for one batch.
+
+The loss (paper Eq. 10-12), to be minimised:
+  L = -mean(min(rho A, clip(rho, 1 - eps, 1 + eps) A))
+      + c1 * 0.5 mean((V - V_target)^2) - c2 * mean(H(pi(.|s)))
+with rho = pi(a|s) / pi_old(a|s), A the GAE advantages normalised over the
+minibatch and V_target = A_raw + V_old (the lambda-return).
+
+Parameters are grouped for optax: the encoder (its own learning rate, or
+frozen: the paper's transfer mode) and the actor-critic heads; the gradient
+is clipped by its global norm first.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxbroncho.agents.config import PPOConfig
+from jaxbroncho.agents.data import Normaliser
+from jaxbroncho.agents.networks import Agent
+from jaxbroncho.agents.pretrain import labels
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a PPO run carries from one update to the next (checkpointed whole).
+
+    params: the agent's variables; opt_state: optax state; env_state: the
+    batched env state (num_envs, ...); norm: the proprio normaliser; key: ()
+    PRNG key; update: () int32 updates done; env_steps: () int32;
+    ep_return: (num_envs,) float, return of each env's running episode.
+    """
+
+    params: Any
+    opt_state: Any
+    env_state: Any
+    norm: Normaliser
+    key: jax.Array
+    update: jax.Array
+    env_steps: jax.Array
+    ep_return: jax.Array
+
+
+def make_optimizer(cfg: PPOConfig, params) -> optax.GradientTransformation:
+    """Global-norm clip, then Adam per group ('encoder' at ``encoder_lr`` or frozen)."""
+    enc = optax.set_to_zero() if cfg.freeze_encoder or cfg.encoder_lr == 0 else optax.adam(
+        cfg.encoder_lr, eps=1e-5)
+    groups = optax.multi_transform(
+        {"train": optax.adam(cfg.lr, eps=1e-5), "frozen": enc},
+        labels(params, lambda names: "encoder" not in names))
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), groups)
+
+
+def policy_apply(agent: Agent, params, norm: Normaliser, obs: dict):
+    """(logits (B, 12), value (B,)) of a batched observation dict."""
+    return agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]))
+
+
+def gae(reward, value, done, truncation, v_final, last_value, gamma, lam):
+    """Generalised advantage estimation over a rollout (time-major).
+
+    Args:
+      reward, value, done, truncation, v_final: (T, B); ``done`` ends an
+        episode after step t; where ``truncation`` also holds it was cut, not
+        terminated, and bootstraps from ``v_final`` = V(its last observation).
+      last_value: (B,) V of the observation after the rollout.
+    Returns:
+      (advantages (T, B), value targets (T, B)).
+    """
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    boot = jnp.where(done > 0, truncation * v_final, next_value)
+    delta = reward + gamma * boot - value
+
+    def back(acc, x):
+        d, dn = x
+        acc = d + gamma * lam * (1.0 - dn) * acc
+        return acc, acc
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (delta, done), reverse=True)
+    return adv, adv + value
+
+
+def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig):
+    """The PPO loss of one minibatch; (() loss, parts dict).
+
+    batch: obs (dict of (M, ...)), action (M,) int, logp (M,) old log-probs,
+    adv (M,) raw advantages, target (M,) value targets.
+    """
+    logits, value = policy_apply(agent, params, norm, batch["obs"])
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, batch["action"][:, None], axis=1)[:, 0]
+    adv = batch["adv"]
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ratio = jnp.exp(logp - batch["logp"])
+    clipped = jnp.clip(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip)
+    policy = -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
+    value_loss = 0.5 * jnp.mean((value - batch["target"]) ** 2)
+    entropy = jnp.mean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1))
+    total = policy + cfg.c1 * value_loss - cfg.c2 * entropy
+    approx_kl = jnp.mean(batch["logp"] - logp)
+    clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > cfg.clip).astype(jnp.float32))
+    return total, {"loss/policy": policy, "loss/value": value_loss, "loss/entropy": entropy,
+                   "loss/approx_kl": approx_kl, "loss/clip_frac": clip_frac}
+
+
+def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransformation):
+    """The pure update function: refresh the resets, roll out, GAE, SGD.
+
+    ``wrapper`` is the batched auto-reset env (``env.wrappers.CachedAutoReset``:
+    ``step(state, action (B,))`` and ``refresh(state, key)``).
+    Returns ``update(ts) -> (ts, metrics)`` with per-update scalars: the
+    mean loss parts, ``rollout/reward`` (mean per step), and over the episodes
+    that ended in this rollout ``episodes``, ``success`` (count),
+    ``return_sum`` and ``length_sum`` (so that means can be pooled).
+    """
+    T, B = cfg.rollout_steps, cfg.num_envs
+    n_mb = cfg.minibatches
+
+    def rollout_step(carry, _):
+        params, norm, es, key, ep_ret = carry
+        key, k_act = jax.random.split(key)
+        logits, value = policy_apply(agent, params, norm, es.obs)
+        action = jax.random.categorical(k_act, logits)
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], axis=1)[:, 0]
+        nxt = wrapper.step(es, action)
+        done, trunc = nxt.done, nxt.info["truncation"]
+        cut = done * trunc
+        v_final = jax.lax.cond(
+            jnp.any(cut > 0),
+            lambda: policy_apply(agent, params, norm, nxt.info["final_obs"])[1],
+            lambda: jnp.zeros_like(value))
+        ep_ret = ep_ret + nxt.reward
+        fm = nxt.info["final_metrics"]
+        stats = {
+            "episodes": jnp.sum(done),
+            "success": jnp.sum(done * fm["episode/success"]),
+            "return_sum": jnp.sum(done * ep_ret),
+            "length_sum": jnp.sum(done * fm["episode/actions"]),
+            "reward": jnp.mean(nxt.reward),
+        }
+        ep_ret = jnp.where(done > 0, 0.0, ep_ret)
+        tr = {"obs": es.obs, "action": action, "logp": logp, "value": value,
+              "reward": nxt.reward, "done": done, "trunc": trunc, "v_final": v_final}
+        return (params, norm, nxt, key, ep_ret), (tr, stats)
+
+    def sgd(params, opt_state, norm, data, key):
+        flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), data)
+
+        def epoch(carry, k):
+            params, opt_state = carry
+            perm = jax.random.permutation(k, T * B)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, -1) + x.shape[1:]), flat)
+
+            def step(carry, mb):
+                params, opt_state = carry
+                (_, parts), g = jax.value_and_grad(
+                    lambda p: ppo_loss(agent, p, norm, mb, cfg), has_aux=True)(params)
+                upd, opt_state = tx.update(g, opt_state, params)
+                parts["grad_norm"] = optax.global_norm(g)
+                return (optax.apply_updates(params, upd), opt_state), parts
+
+            return jax.lax.scan(step, (params, opt_state), mbs)
+
+        (params, opt_state), parts = jax.lax.scan(
+            epoch, (params, opt_state), jax.random.split(key, cfg.epochs))
+        return params, opt_state, jax.tree.map(jnp.mean, parts)
+
+    def update(ts: TrainState):
+        key, k_refresh, k_roll, k_sgd = jax.random.split(ts.key, 4)
+        es = wrapper.refresh(ts.env_state, k_refresh)
+        carry = (ts.params, ts.norm, es, k_roll, ts.ep_return)
+        (_, _, es, _, ep_ret), (tr, stats) = jax.lax.scan(rollout_step, carry, None, length=T)
+        last_value = policy_apply(agent, ts.params, ts.norm, es.obs)[1]
+        adv, target = gae(tr["reward"], tr["value"], tr["done"], tr["trunc"], tr["v_final"],
+                          last_value, cfg.gamma, cfg.gae_lambda)
+        data = {"obs": tr["obs"], "action": tr["action"], "logp": tr["logp"], "adv": adv,
+                "target": target}
+        params, opt_state, parts = sgd(ts.params, ts.opt_state, ts.norm, data, k_sgd)
+        metrics = {k: jnp.sum(v) for k, v in stats.items() if k != "reward"}
+        metrics["rollout/reward"] = jnp.mean(stats["reward"])
+        metrics.update(parts)
+        ts = ts.replace(params=params, opt_state=opt_state, env_state=es, key=key,
+                        update=ts.update + 1, env_steps=ts.env_steps + T * B, ep_return=ep_ret)
+        return ts, metrics
+
+    return update

@@ -1,0 +1,163 @@
+"""``python -m jaxbroncho.train``: train the BronchoCopilot agent (stages I-III) and evaluate it.
+
+  python -m jaxbroncho.train --task UL5                 # all stages, small preset
+  python -m jaxbroncho.train --task LUL:3 --config small --steps 100000
+  python -m jaxbroncho.train --task UL5 --stage 3 --logdir runs/ul5 --resume
+
+Stages: 1 (collect the dataset, pretrain the visual model and the proprio
+autoencoder), 2 (the fusion), 3 (PPO), eval (80 trials, greedy and sampled);
+``all`` runs them in order, reusing what ``--logdir`` already holds. With
+``--json`` the last line is one JSON object (``eval_success_rate``,
+``eval_success_rate_sampled``, ``na``, ``tl``, ``f_max``, ``f_mean``,
+``wall_s``, ``env_steps``, ``checkpoint``, ...). Everything is checked
+before anything is built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from jaxbroncho.agents.config import FUSIONS, MODALITIES, PRESETS, preset
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="small", choices=PRESETS, help="preset (default small)")
+    ap.add_argument("--task", default="UL5", help="UL5, UR5, LL5, LOBE:GEN[:RULE] or random")
+    ap.add_argument("--case", default="default", help="airway case")
+    ap.add_argument("--stage", default="all", choices=("all", "1", "2", "3", "eval"))
+    ap.add_argument("--logdir", default=None, help="run folder (default runs/<task>-<config>)")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the PPO run checkpointed under --logdir exactly")
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None, help="PPO budget in env steps")
+    ap.add_argument("--envs", type=int, default=None, help="parallel PPO environments")
+    ap.add_argument("--fusion", choices=FUSIONS, default=None)
+    ap.add_argument("--modality", choices=MODALITIES, default=None,
+                    help="both, vision (w/o P) or proprio (w/o V)")
+    ap.add_argument("--freeze-encoder", action="store_true",
+                    help="train the actor and critic only (the transfer mode)")
+    ap.add_argument("--max-actions", type=int, default=None, help="episode limit")
+    ap.add_argument("--trials", type=int, default=None, help="evaluation trials (default 80)")
+    ap.add_argument("--max-updates", type=int, default=None,
+                    help="stop after this many PPO updates in this process (resume later)")
+    ap.add_argument("--out", default=None, help="video of evaluation trial 0 (.gif or .mp4)")
+    ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    return ap.parse_args(argv)
+
+
+def build_config(args):
+    """The ``TrainConfig`` the arguments describe; ``ValueError`` naming what is wrong."""
+    from jaxbroncho.env import EnvConfig
+
+    cfg = preset(args.config)
+    enc, ppo, top = {}, {}, {"task": args.task, "case": args.case}
+    if args.fusion:
+        enc["fusion"] = args.fusion
+    if args.modality:
+        enc["modality"] = args.modality
+    if args.steps is not None:
+        ppo["total_env_steps"] = args.steps
+    if args.envs is not None:
+        ppo["num_envs"] = args.envs
+    if args.freeze_encoder:
+        ppo["freeze_encoder"] = True
+    if args.seed is not None:
+        top["seed"] = args.seed
+    if args.max_actions is not None:
+        top["max_actions"] = args.max_actions
+    if args.trials is not None:
+        top["eval_trials"] = args.trials
+    cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, **enc),
+                      ppo=dataclasses.replace(cfg.ppo, **ppo), **top)
+    # The env's own checks (unknown case or task) before anything is built.
+    EnvConfig(case=cfg.case, task=cfg.task, image_size=cfg.image_size,
+              n_backbone=cfg.n_backbone, max_actions=cfg.max_actions)
+    return cfg
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    t0 = time.perf_counter()
+    try:
+        cfg = build_config(args)
+    except ValueError as err:
+        raise SystemExit(f"train: {err}") from None
+    if args.max_updates is not None and args.max_updates < 1:
+        raise SystemExit(f"train: --max-updates {args.max_updates}: use at least 1")
+    if args.out and not args.out.lower().endswith((".gif", ".mp4")):
+        raise SystemExit(f"train: --out {args.out!r}: use a .gif or .mp4 file")
+    logdir = Path(args.logdir or f"runs/{cfg.task.lower().replace(':', '_')}-{cfg.preset}")
+    if args.resume:
+        from jaxbroncho.agents.checkpoint import saved_config
+
+        try:
+            saved, step = saved_config(logdir)
+        except ValueError as err:
+            raise SystemExit(f"train: --resume: {err}") from None
+        if saved != cfg:
+            diff = {k: (v, cfg.to_dict()[k]) for k, v in saved.to_dict().items()
+                    if cfg.to_dict()[k] != v}
+            raise SystemExit(f"train: --resume: {logdir} holds a run of another config "
+                             f"(saved vs asked: {diff})")
+
+    from jaxbroncho.agents.evaluation import evaluate
+    from jaxbroncho.agents.pipeline import Run
+
+    progress = not args.json
+    run = Run(cfg, logdir, progress=progress)
+    out: dict = {"task": cfg.task, "case": cfg.case, "config": cfg.preset,
+                 "fusion": cfg.encoder.fusion, "modality": cfg.encoder.modality}
+    stage = args.stage
+    loaded = run.load_encoder() if stage in ("3", "eval") or args.resume else None
+    if stage in ("all", "1", "2") and not (args.resume and loaded):
+        params, norm, losses = run.pretrain(("1", "2") if stage == "all" else (stage,))
+        out["stage_losses"] = {k: v[-1] if isinstance(v, list) and v else v
+                               for k, v in losses.items()}
+    elif loaded is None:
+        raise SystemExit(f"train: --stage {stage} needs the stage I/II encoder in "
+                         f"{logdir / 'encoder'}: run stages 1 and 2 first")
+    else:
+        params, norm = loaded
+    env_steps = 0
+    if stage in ("all", "3"):
+        ts = run.train(params, norm, resume=args.resume, max_updates=args.max_updates)
+        params, env_steps = ts.params, int(ts.env_steps)
+        if int(ts.update) < cfg.ppo.updates:
+            out.update(stopped_at_update=int(ts.update), updates=cfg.ppo.updates)
+    elif stage == "eval":
+        from jaxbroncho.agents import checkpoint as ckpt
+
+        mgr = ckpt.manager(logdir)
+        if mgr.latest_step() is None:
+            raise SystemExit(f"train: --stage eval: no checkpoint under {logdir}")
+        ts = ckpt.restore(mgr, mgr.latest_step(), run.init_train_state(params, norm))
+        params, env_steps = ts.params, int(ts.env_steps)
+    out["env_steps"] = env_steps
+    out["checkpoint"] = str((logdir / "checkpoints").absolute())
+    if stage in ("all", "3", "eval") and "stopped_at_update" not in out:
+        greedy, _, trace = evaluate(run.env, run.agent, params, norm, cfg.eval_trials, True,
+                                    cfg.seed + 1000, record=bool(args.out), progress=progress)
+        sampled, _, _ = evaluate(run.env, run.agent, params, norm, cfg.eval_trials, False,
+                                 cfg.seed + 1000, progress=progress)
+        out.update(eval_success_rate=greedy["success_rate"],
+                   eval_success_rate_sampled=sampled["success_rate"],
+                   na=greedy["mean_actions"], tl=greedy["tl"], f_max=greedy["f_max"],
+                   f_mean=greedy["f_mean"], generation_reached=greedy["generation_reached"],
+                   exits=greedy["exits"], trials=greedy["trials"], eval_sampled=sampled)
+        if args.out:
+            from jaxbroncho.env.video import write_video
+
+            write_video(run.env, trace, args.out)
+            out["video"] = args.out
+        (logdir / "eval.json").write_text(json.dumps(out, indent=1))
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

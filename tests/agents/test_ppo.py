@@ -1,0 +1,85 @@
+"""PPO's loss and GAE against hand computations (numpy loops)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbroncho.agents.config import PPOConfig, preset
+from jaxbroncho.agents.data import Normaliser
+from jaxbroncho.agents.networks import NUM_ACTIONS, Agent
+from jaxbroncho.agents.pipeline import init_params
+from jaxbroncho.agents.ppo import gae, policy_apply, ppo_loss
+
+
+def gae_loop(r, v, done, trunc, v_final, last, gamma, lam):
+    """GAE written as the textbook loop, one env at a time."""
+    t_len, b = r.shape
+    adv = np.zeros_like(r)
+    for j in range(b):
+        acc = 0.0
+        for t in reversed(range(t_len)):
+            if done[t, j]:
+                nxt = v_final[t, j] if trunc[t, j] else 0.0
+                acc = 0.0
+            else:
+                nxt = v[t + 1, j] if t + 1 < t_len else last[j]
+            delta = r[t, j] + gamma * nxt - v[t, j]
+            acc = delta + gamma * lam * acc
+            adv[t, j] = acc
+    return adv
+
+
+def test_gae_matches_the_loop_with_terminations_and_truncations():
+    rng = np.random.default_rng(0)
+    t_len, b = 9, 4
+    r = rng.normal(size=(t_len, b)).astype(np.float32)
+    v = rng.normal(size=(t_len, b)).astype(np.float32)
+    done = np.zeros((t_len, b), np.float32)
+    trunc = np.zeros((t_len, b), np.float32)
+    done[3, 0] = 1  # terminated
+    done[5, 1] = trunc[5, 1] = 1  # truncated: bootstraps from v_final
+    done[8, 2] = 1  # terminated on the last step
+    v_final = rng.normal(size=(t_len, b)).astype(np.float32)
+    last = rng.normal(size=b).astype(np.float32)
+    adv, target = gae(*map(jnp.asarray, (r, v, done, trunc, v_final, last)), 0.97, 0.9)
+    ref = gae_loop(r, v, done, trunc, v_final, last, 0.97, 0.9)
+    np.testing.assert_allclose(np.asarray(adv), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(target), ref + v, rtol=1e-5, atol=1e-5)
+
+
+def test_ppo_loss_matches_a_hand_computation():
+    cfg = preset("tiny")
+    ppo = PPOConfig(clip=0.2, c1=0.5, c2=0.01, num_envs=4, rollout_steps=2, minibatches=1)
+    agent = Agent(cfg.encoder, cfg.image_size, 3 * cfg.n_backbone, 16, 2)
+    params = init_params(agent, cfg, jax.random.PRNGKey(3))
+    rng = np.random.default_rng(1)
+    n = 8
+    obs = {"pixels/frames": jnp.asarray(rng.integers(0, 255, (n, 3, 16, 16, 3)), jnp.uint8),
+           "proprio": jnp.asarray(rng.normal(size=(n, 3 * cfg.n_backbone)), jnp.float32)}
+    norm = Normaliser(jnp.zeros(3 * cfg.n_backbone), jnp.ones(3 * cfg.n_backbone))
+    logits, value = policy_apply(agent, params, norm, obs)
+    logits, value = np.asarray(logits, np.float64), np.asarray(value, np.float64)
+    action = rng.integers(0, NUM_ACTIONS, n)
+    # Old log-probs off by up to +-0.5 so that some ratios are clipped.
+    lp_all = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+    lp = lp_all[np.arange(n), action]
+    old = lp + rng.uniform(-0.5, 0.5, n)
+    adv_raw = rng.normal(size=n)
+    target = rng.normal(size=n)
+    batch = {"obs": obs, "action": jnp.asarray(action), "logp": jnp.asarray(old, jnp.float32),
+             "adv": jnp.asarray(adv_raw, jnp.float32), "target": jnp.asarray(target, jnp.float32)}
+    loss, parts = jax.jit(lambda p: ppo_loss(agent, p, norm, batch, ppo))(params)
+
+    adv = (adv_raw - adv_raw.mean()) / (adv_raw.std() + 1e-8)
+    ratio = np.exp(lp - old)
+    surrogate = np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv)
+    policy = -np.mean(surrogate)
+    value_loss = 0.5 * np.mean((value - target) ** 2)
+    probs = np.exp(lp_all)
+    entropy = np.mean(-(probs * lp_all).sum(-1))
+    assert np.any(np.abs(ratio - 1) > 0.2), "the batch should exercise the clip"
+    np.testing.assert_allclose(float(parts["loss/policy"]), policy, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(float(parts["loss/value"]), value_loss, rtol=1e-4)
+    np.testing.assert_allclose(float(parts["loss/entropy"]), entropy, rtol=1e-4)
+    np.testing.assert_allclose(float(loss), policy + 0.5 * value_loss - 0.01 * entropy,
+                               rtol=1e-4, atol=1e-6)
