@@ -35,6 +35,7 @@ from jaxbroncho.env.config import (
 )
 from jaxbroncho.env.reward import locate, reward_and_exit
 from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
+from jaxbroncho.physics.actuation import clip_actuation
 from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
 
 NUM_ACTIONS = physics.NUM_ACTIONS
@@ -150,8 +151,14 @@ class BronchoEnv(Env):
         return "jaxbroncho"
 
     def reset(self, rng: jax.Array) -> State:
-        """A new episode: robot at its initial insertion, a (drawn) anatomy and target."""
-        k_task, k_stiff = jax.random.split(rng)
+        """A new episode: a (drawn) anatomy and target, the robot at its initial
+        insertion and bends, jittered (``insertion_jitter``, ``bend_jitter``).
+
+        rng: a PRNG key. Its split's first two keys are those a reset drew
+        the task and the stiffness from before the start was jittered, so
+        with zero jitter a key gives the episode it gave then.
+        """
+        k_task, k_stiff, k_start = jax.random.split(rng, 3)
         if len(self.airways) == 1:
             task = jax.random.randint(k_task, (), 0, self.tasks.size)
         else:  # an anatomy uniformly, then one of its targets
@@ -161,7 +168,8 @@ class BronchoEnv(Env):
         j = self.config.stiffness_jitter
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
         model = self.robot_model(stiffness)
-        robot = physics.init_state(model, self.contact, *self.insertion(task))
+        robot = physics.init_state(model, self.contact, *self.insertion(task),
+                                   actuation=self.start_actuation(model, k_start))
         frame, brightness = self._frame(model, robot)
         zero = jnp.zeros(())
         es = EnvState(
@@ -277,6 +285,21 @@ class BronchoEnv(Env):
         """Map an action of the disallowed tube to the same action of the allowed one."""
         base = action % SHEATH_ACTIONS
         return jnp.where(es.k < PRIOR_GENERATION, base, base + SHEATH_ACTIONS)
+
+    def start_actuation(self, model: physics.RobotModel, key: jax.Array) -> physics.Actuation:
+        """The first actuation of an episode: ``model.act_init`` (m, rad) with the
+        insertion and the four bend angles moved by uniform draws of at most
+        ``insertion_jitter`` and ``bend_jitter``, clipped to the model's limits
+        (which only a robot started at its limits needs)."""
+        cfg = self.config
+        k_insert, k_bend = jax.random.split(key)
+        dt = model.act_init.dtype
+        insert = jax.random.uniform(k_insert, (), dt, -1.0, 1.0) * cfg.insertion_jitter
+        bends = jax.random.uniform(k_bend, (4,), dt, -1.0, 1.0) * cfg.bend_jitter
+        # Actuation.vector: insertion, sheath xOz, yOz, extension, endo xOz, yOz.
+        delta = jnp.stack([insert, bends[0], bends[1], jnp.zeros((), dt), bends[2], bends[3]])
+        act, _ = clip_actuation(model, physics.Actuation.from_vector(model.act_init + delta))
+        return act
 
     def insertion(self, task: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Insertion point (3,) m and unit direction (3,) of a task row's anatomy."""

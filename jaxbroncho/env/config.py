@@ -62,6 +62,13 @@ class EnvConfig:
         the other tube is mapped to the same action of the allowed one).
       stiffness_jitter: domain randomisation of both Young's moduli, a factor
         drawn uniformly in [1 - j, 1 + j] at every reset [-].
+      insertion_jitter: the start's sheath insertion is the robot's
+        ``insertion_init`` plus a draw uniform in [-j, j] at every reset, so
+        that trials differ [m, 0-10 mm; 3 mm = one insertion action; 0 = a
+        fixed start].
+      bend_jitter: the start's bend of each tube in each of its two planes
+        (sheath and endoscope, xOz and yOz) is a draw uniform in [-j, j] at
+        every reset, instead of straight [rad, 0-0.5; 0 = straight].
       anatomies: domain randomisation of the anatomy: the case's tree and
         ``anatomies - 1`` more grown with the same settings from the seeds
         after the case's (``anatomy_configs``); each reset draws one uniformly,
@@ -87,6 +94,8 @@ class EnvConfig:
     proprio_scale: float = 0.1
     prior: bool = False
     stiffness_jitter: float = 0.0
+    insertion_jitter: float = 3e-3
+    bend_jitter: float = 0.05
     anatomies: int = 1
 
     def __post_init__(self):
@@ -128,6 +137,9 @@ class EnvConfig:
             )
         _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
         _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
+        # 10 mm: the default robot's insertion_init (20 mm) less insertion_min.
+        _range("insertion_jitter", self.insertion_jitter, 0.0, 1e-2)
+        _range("bend_jitter", self.bend_jitter, 0.0, 0.5)
         if isinstance(self.anatomies, bool) or not isinstance(self.anatomies, int) or not (
             1 <= self.anatomies <= MAX_ANATOMIES
         ):

@@ -16,6 +16,10 @@ the target. The physics is deterministic, so that is an episode the actions
 taken produce from the reset, within the same action budget; the JSON says
 how many episodes were replanned (``replanned``). ``--replan 0`` gives the
 greedy explorer alone.
+
+Each trial starts where its reset puts it: with ``EnvConfig``'s reset jitter
+(3 mm of insertion, 0.05 rad per bend plane) unless ``--insertion-jitter 0
+--bend-jitter 0`` asks for the fixed straight start; the JSON line says which.
 """
 
 from __future__ import annotations
@@ -225,6 +229,10 @@ def main(argv=None) -> None:
     ap.add_argument("--max-actions", type=int, default=500)
     ap.add_argument("--anatomies", type=int, default=1,
                     help="domain randomisation: the case and N-1 trees from the next seeds")
+    ap.add_argument("--insertion-jitter", type=float, default=EnvConfig.insertion_jitter,
+                    metavar="M", help="reset jitter of the start's insertion, m (0: fixed)")
+    ap.add_argument("--bend-jitter", type=float, default=EnvConfig.bend_jitter,
+                    metavar="RAD", help="reset jitter of the start's bends, rad (0: straight)")
     ap.add_argument("--noise", type=float, default=ExplorerConfig.noise, help="explorer noise")
     ap.add_argument("--explorer", default="{}", metavar="JSON",
                     help='ExplorerConfig fields, e.g. \'{"sheath_bend_max": 0.65}\'')
@@ -248,7 +256,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"--out {args.out!r}: use a .mp4 or .gif file")
     try:
         cfg = EnvConfig(case=args.case, task=args.task, max_actions=args.max_actions,
-                        anatomies=args.anatomies)
+                        anatomies=args.anatomies, insertion_jitter=args.insertion_jitter,
+                        bend_jitter=args.bend_jitter)
     except ValueError as err:
         raise SystemExit(str(err)) from None
     try:
@@ -272,6 +281,8 @@ def main(argv=None) -> None:
         **({"explorer": fields} if fields and args.policy != "random" else {}),
         **({"replan": args.replan, "replan_generation": args.replan_generation}
            if args.replan else {}),
+        "insertion_jitter": cfg.insertion_jitter,
+        "bend_jitter": cfg.bend_jitter,
         **summarise(metrics),
         "seconds": round(time.perf_counter() - t0, 1),
     }

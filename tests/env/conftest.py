@@ -20,7 +20,10 @@ def small_airway_env():
 
 @pytest.fixture(scope="session")
 def env(small_airway_env):
-    cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=50)
+    """A fixed start (no reset jitter): the explorer and step tests rely on the
+    robot starting straight at its initial insertion."""
+    cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=50,
+                    insertion_jitter=0.0, bend_jitter=0.0)
     return BronchoEnv(cfg, airway=small_airway_env, robot=ROBOT, camera=CAMERA)
 
 

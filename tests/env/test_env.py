@@ -35,6 +35,15 @@ def test_reset_and_step_observations(env, jitted):
     )
 
 
+def test_reset_without_jitter_is_one_fixed_start(env, jitted):
+    """Zero jitter: any key starts the robot straight at its initial insertion
+    (the jittered starts are checked in test_wrappers.py, on a batch of resets)."""
+    fixed = [jitted[0](k).pipeline_state.robot for k in jax.random.split(jax.random.PRNGKey(5))]
+    np.testing.assert_array_equal(np.asarray(fixed[0].nodes), np.asarray(fixed[1].nodes))
+    np.testing.assert_array_equal(np.asarray(fixed[0].actuation.vector),
+                                  np.asarray(env.model.act_init))
+
+
 def test_step_keeps_the_state_types(env):
     """step's output state has reset's shapes, dtypes and weak types leaf by leaf,
     so a jitted step is compiled once and the state can be a lax.scan carry."""
@@ -114,6 +123,11 @@ def test_bad_config_values():
         (dict(image_size=3), "image_size"),
         (dict(anatomies=0), "anatomies"),
         (dict(anatomies=2.0), "anatomies"),
+        (dict(insertion_jitter=-1e-3), "insertion_jitter"),
+        (dict(insertion_jitter=0.02), "insertion_jitter"),
+        (dict(bend_jitter=0.6), "bend_jitter"),
+        (dict(bend_jitter=float("nan")), "bend_jitter"),
+        (dict(bend_jitter=True), "bend_jitter"),
     ):
         with pytest.raises(ValueError, match=field):
             EnvConfig(**kw)

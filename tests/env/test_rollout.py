@@ -23,8 +23,9 @@ def walk_env(env, first_state):
     es = first_state.pipeline_state
     tip, _ = physics.tip_pose(env.model, es.robot)
     dist = float(jnp.linalg.norm(tip - env.tasks.target[0]))
+    # A fixed start, as ``env``'s: the radius is measured from its tip.
     cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=12,
-                    success_radius=dist - 8e-3)
+                    success_radius=dist - 8e-3, insertion_jitter=0.0, bend_jitter=0.0)
     return BronchoEnv(cfg, airway=env.airway, robot=env.robot_config, camera=env.camera)
 
 
@@ -65,3 +66,10 @@ def test_rollout_rejects_a_bad_replan_count_before_building_the_env():
         rollout.main(["--task", "UL5", "--replan", "-1", "--json"])
     with pytest.raises(SystemExit, match="--replan-generation"):
         rollout.main(["--task", "UL5", "--replan", "2", "--replan-generation", "-1", "--json"])
+
+
+def test_rollout_rejects_a_bad_reset_jitter_before_building_the_env():
+    with pytest.raises(SystemExit, match="bend_jitter"):
+        rollout.main(["--task", "UL5", "--bend-jitter", "2", "--json"])
+    with pytest.raises(SystemExit, match="insertion_jitter"):
+        rollout.main(["--task", "UL5", "--insertion-jitter", "-0.001", "--json"])
