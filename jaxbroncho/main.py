@@ -4,8 +4,10 @@ What ``bash scripts/run.sh`` runs. It grows the default anatomy and writes its
 picture, mesh and morphometry report under ``out/``, then drives the robot
 towards the UL5 target with the scripted explorer (replanning failed trials
 from the hand-over, ``--replan``) and writes a video of the first attempt of
-trial 0 and the paper's metrics. Training joins this job when the agents land; the command
-stays the same.
+trial 0 and the paper's metrics. Last it trains the BronchoCopilot agent (all three
+stages, the small preset) on a generation-3 target with a budget that fits about 20
+minutes on two cores, evaluates it and writes its video, learning curve and metrics
+under ``out/agent/``.
 """
 
 from __future__ import annotations
@@ -13,6 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+
+TRAIN_TASK = "LLL:3"
+TRAIN_STEPS = 30_000
+TRAIN_TRIALS = 20
 
 
 def main(argv=None) -> None:
@@ -22,8 +28,15 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=4, help="explorer trials")
     ap.add_argument("--replan", type=int, default=4, metavar="K",
                     help="continuations the explorer simulates per failed trial (0: off)")
+    ap.add_argument("--train-task", default=TRAIN_TASK, help="the agent's task")
+    ap.add_argument("--train-steps", type=int, default=TRAIN_STEPS,
+                    help="the agent's PPO budget in env steps (0: skip training)")
+    ap.add_argument("--eval-trials", type=int, default=TRAIN_TRIALS,
+                    help="the agent's evaluation trials")
     ap.add_argument("--out", default="out", help="output folder")
     args = ap.parse_args(argv)
+    if args.train_steps < 0 or args.eval_trials < 1:
+        raise SystemExit("--train-steps must be >= 0 and --eval-trials >= 1")
     if args.trials < 1:
         raise SystemExit("--trials must be at least 1")
     if args.replan < 0:
@@ -36,7 +49,7 @@ def main(argv=None) -> None:
     from jaxbroncho.airways.report import airway_report
     from jaxbroncho.airways.show import draw_tree
 
-    print(f"[1/2] airway '{args.case}': growing the tree and baking its SDF "
+    print(f"[1/3] airway '{args.case}': growing the tree and baking its SDF "
           "(a few minutes the first time, cached after)")
     airway = build_airway(get_case(args.case))
     draw_tree(airway, str(out / "tree.png"))
@@ -51,7 +64,7 @@ def main(argv=None) -> None:
     from jaxbroncho.env.rollout import make_policy, run_trials, summarise
     from jaxbroncho.env.video import write_video
 
-    print(f"[2/2] environment: the scripted explorer on {args.task}, {args.trials} trials "
+    print(f"[2/3] environment: the scripted explorer on {args.task}, {args.trials} trials "
           "(compiles first, a minute or two)")
     env = BronchoEnv(EnvConfig(case=args.case, task=args.task), airway=airway)
     metrics, trace = run_trials(env, make_policy(env, "explorer"), args.trials, record=True,
@@ -62,8 +75,24 @@ def main(argv=None) -> None:
     write_video(env, trace, str(video))
     (out / "rollout.json").write_text(json.dumps(summary, indent=1))
     print(f"      wrote {video}, {out / 'rollout.json'}")
+    agent = {}
+    if args.train_steps:
+        from jaxbroncho import train
+
+        print(f"[3/3] agent: the staged encoder and PPO on {args.train_task}, "
+              f"{args.train_steps} env steps, then {args.eval_trials} evaluation trials")
+        video_agent = out / "agent" / f"{args.train_task.lower().replace(':', '_')}.gif"
+        argv_train = ["--task", args.train_task, "--case", args.case, "--steps",
+                      str(args.train_steps), "--trials", str(args.eval_trials),
+                      "--logdir", str(out / "agent"), "--out", str(video_agent)]
+        agent = train.run(train.parse(argv_train))
+        print(f"      wrote {video_agent}, {out / 'agent' / 'learning_curve.png'}, "
+              f"{out / 'agent' / 'eval.json'}")
     print(json.dumps({"branches": report["branches"], "max_generation": report["max_generation"],
-                      **summary}))
+                      **summary,
+                      **{f"agent_{k}": agent.get(k) for k in
+                         ("eval_success_rate", "eval_success_rate_sampled", "wall_s")
+                         if agent}}))
 
 
 if __name__ == "__main__":

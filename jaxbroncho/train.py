@@ -76,12 +76,19 @@ def build_config(args):
                       ppo=dataclasses.replace(cfg.ppo, **ppo), **top)
     # The env's own checks (unknown case or task) before anything is built.
     EnvConfig(case=cfg.case, task=cfg.task, image_size=cfg.image_size,
-              n_backbone=cfg.n_backbone, max_actions=cfg.max_actions)
+              n_backbone=cfg.n_backbone, max_actions=cfg.max_actions,
+              w_distance=cfg.w_distance, w_angle=cfg.w_angle)
     return cfg
 
 
 def main(argv=None) -> None:
     args = parse(argv)
+    out = run(args)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+
+
+def run(args) -> dict:
+    """The stages ``args`` ask for; returns the summary dict (``main`` prints it)."""
     t0 = time.perf_counter()
     try:
         cfg = build_config(args)
@@ -109,13 +116,13 @@ def main(argv=None) -> None:
     from jaxbroncho.agents.pipeline import Run
 
     progress = not args.json
-    run = Run(cfg, logdir, progress=progress)
+    job = Run(cfg, logdir, progress=progress)
     out: dict = {"task": cfg.task, "case": cfg.case, "config": cfg.preset,
                  "fusion": cfg.encoder.fusion, "modality": cfg.encoder.modality}
     stage = args.stage
-    loaded = run.load_encoder() if stage in ("3", "eval") or args.resume else None
+    loaded = job.load_encoder() if stage in ("3", "eval") or args.resume else None
     if stage in ("all", "1", "2") and not (args.resume and loaded):
-        params, norm, losses = run.pretrain(("1", "2") if stage == "all" else (stage,))
+        params, norm, losses = job.pretrain(("1", "2") if stage == "all" else (stage,))
         out["stage_losses"] = {k: v[-1] if isinstance(v, list) and v else v
                                for k, v in losses.items()}
     elif loaded is None:
@@ -125,24 +132,21 @@ def main(argv=None) -> None:
         params, norm = loaded
     env_steps = 0
     if stage in ("all", "3"):
-        ts = run.train(params, norm, resume=args.resume, max_updates=args.max_updates)
+        ts = job.train(params, norm, resume=args.resume, max_updates=args.max_updates)
         params, env_steps = ts.params, int(ts.env_steps)
         if int(ts.update) < cfg.ppo.updates:
             out.update(stopped_at_update=int(ts.update), updates=cfg.ppo.updates)
     elif stage == "eval":
-        from jaxbroncho.agents import checkpoint as ckpt
-
-        mgr = ckpt.manager(logdir)
-        if mgr.latest_step() is None:
-            raise SystemExit(f"train: --stage eval: no checkpoint under {logdir}")
-        ts = ckpt.restore(mgr, mgr.latest_step(), run.init_train_state(params, norm))
-        params, env_steps = ts.params, int(ts.env_steps)
+        try:
+            params, norm, env_steps = job.load_agent()
+        except ValueError as err:
+            raise SystemExit(f"train: --stage eval: {err}") from None
     out["env_steps"] = env_steps
     out["checkpoint"] = str((logdir / "checkpoints").absolute())
     if stage in ("all", "3", "eval") and "stopped_at_update" not in out:
-        greedy, _, trace = evaluate(run.env, run.agent, params, norm, cfg.eval_trials, True,
+        greedy, _, trace = evaluate(job.env, job.agent, params, norm, cfg.eval_trials, True,
                                     cfg.seed + 1000, record=bool(args.out), progress=progress)
-        sampled, _, _ = evaluate(run.env, run.agent, params, norm, cfg.eval_trials, False,
+        sampled, _, _ = evaluate(job.env, job.agent, params, norm, cfg.eval_trials, False,
                                  cfg.seed + 1000, progress=progress)
         out.update(eval_success_rate=greedy["success_rate"],
                    eval_success_rate_sampled=sampled["success_rate"],
@@ -152,11 +156,11 @@ def main(argv=None) -> None:
         if args.out:
             from jaxbroncho.env.video import write_video
 
-            write_video(run.env, trace, args.out)
+            write_video(job.env, trace, args.out)
             out["video"] = args.out
         (logdir / "eval.json").write_text(json.dumps(out, indent=1))
     out["wall_s"] = round(time.perf_counter() - t0, 1)
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":

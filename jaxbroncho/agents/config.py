@@ -179,6 +179,11 @@ class TrainConfig:
     image_size: camera resolution [px]; n_backbone: backbone points B_1..B_n.
     max_actions: episode limit [actions] (the paper: 500 in evaluation).
     eval_trials: evaluation episodes (the paper: 80).
+    w_distance, w_angle: the reward's weights (``EnvConfig``; the paper gives
+      none). Training uses w_distance = 1 / m rather than the env's 10: the
+      distance term is a penalty every step, and at 10 / m (about -0.5 a
+      step 5 cm from g_k) an early exit (-20 once) beats a 100-step
+      discounted horizon of it, so PPO learns to leave the airway.
     reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
       jitter fields at their defaults) in training and evaluation.
     log_every: updates between logged scalars and checkpoints.
@@ -191,6 +196,8 @@ class TrainConfig:
     n_backbone: int = 16
     max_actions: int = 500
     eval_trials: int = 80
+    w_distance: float = 1.0
+    w_angle: float = 0.1
     seed: int = 0
     log_every: int = 5
     encoder: EncoderConfig = EncoderConfig()

@@ -16,6 +16,7 @@ produces one stops the run with an error instead.
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -41,7 +42,8 @@ def make_env(cfg: TrainConfig, airway=None):
     from jaxbroncho.env import BronchoEnv, EnvConfig
 
     env_cfg = EnvConfig(case=cfg.case, task=cfg.task, image_size=cfg.image_size,
-                        n_backbone=cfg.n_backbone, max_actions=cfg.max_actions)
+                        n_backbone=cfg.n_backbone, max_actions=cfg.max_actions,
+                        w_distance=cfg.w_distance, w_angle=cfg.w_angle)
     return BronchoEnv(env_cfg, airway=airway)
 
 
@@ -133,6 +135,19 @@ class Run:
         self.env = make_env(cfg, airway)
         self.agent = make_agent(cfg)
         self.key = jax.random.PRNGKey(cfg.seed)
+        self._compiled: dict = {}  # jitted reset and update, shared by ``at`` copies
+
+    def at(self, logdir: str | Path) -> Run:
+        """The same run (env, agent, compiled functions) writing under another folder."""
+        other = copy.copy(self)
+        other.logdir = Path(logdir)
+        other.logdir.mkdir(parents=True, exist_ok=True)
+        return other
+
+    def _jit(self, name: str, make):
+        if name not in self._compiled:
+            self._compiled[name] = jax.jit(make())
+        return self._compiled[name]
 
     # -- stages I and II -------------------------------------------------------
     def dataset(self) -> Dataset:
@@ -203,11 +218,26 @@ class Run:
         c = self.cfg.ppo
         tx = make_optimizer(c, params)
         k_env, k_run = jax.random.split(jax.random.fold_in(self.key, 5))
-        env_state = jax.jit(self.wrapper().reset)(jax.random.split(k_env, c.num_envs))
+        reset = self._jit("reset", lambda: self.wrapper().reset)
+        env_state = reset(jax.random.split(k_env, c.num_envs))
         return TrainState(params=params, opt_state=tx.init(params), env_state=env_state,
                           norm=norm, key=k_run, update=jnp.zeros((), jnp.int32),
                           env_steps=jnp.zeros((), jnp.int32),
                           ep_return=jnp.zeros(c.num_envs, jnp.float32))
+
+    def load_agent(self, step: int | None = None):
+        """(params, normaliser, env steps) of checkpoint ``step`` (default the latest)."""
+        mgr = ckpt.manager(self.logdir)
+        step = mgr.latest_step() if step is None else step
+        if step is None:
+            raise ValueError(f"{self.logdir}: no checkpoint")
+        p = 3 * self.cfg.n_backbone
+        params = init_params(self.agent, self.cfg, jax.random.PRNGKey(0))
+        norm = Normaliser(jnp.zeros(p), jnp.ones(p))
+        # Only shapes are needed for the template: no env reset is computed.
+        template = jax.eval_shape(lambda: self.init_train_state(params, norm))
+        ts = ckpt.restore(mgr, step, template)
+        return ts.params, ts.norm, int(ts.env_steps)
 
     def train(self, params, norm, resume: bool = False, max_updates: int | None = None):
         """Stage III; returns the final ``TrainState`` (checkpointed every ``log_every``)."""
@@ -218,8 +248,8 @@ class Run:
         mgr = ckpt.manager(self.logdir)
         if resume and mgr.latest_step() is not None:
             ts = ckpt.restore(mgr, mgr.latest_step(), ts)
-        tx = make_optimizer(c, params)
-        update = jax.jit(make_update(self.agent, self.wrapper(), c, tx))
+        update = self._jit("update", lambda: make_update(
+            self.agent, self.wrapper(), c, make_optimizer(c, params)))
         logger = Logger(self.logdir, resume)
         total = c.updates
         start = int(ts.update)

@@ -1,0 +1,99 @@
+"""The pipeline in the real env (tiny config): stages, checkpoints, exact resume, evaluation,
+and the command's checks of bad input."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxbroncho import train
+from jaxbroncho.agents import checkpoint as ckpt
+from jaxbroncho.agents.evaluation import evaluate
+
+
+def test_pretraining_lowers_the_losses(pretrained, tiny_run):
+    _, norm, losses = pretrained
+    s1_before, s1 = losses["stage1_before"], losses["stage1"][-1]
+    assert s1["image_mse"] < s1_before["image_mse"]
+    assert sum(s1.values()) < sum(s1_before.values())
+    s2_before, s2 = losses["stage2_before"], losses["stage2"][-1]
+    assert sum(s2.values()) < sum(s2_before.values())
+    assert np.all(np.asarray(norm.std) > 0)
+    data = tiny_run.dataset()
+    assert data.size == tiny_run.cfg.pretrain.samples
+    assert data.frames.shape[1:] == (3, 16, 16, 3) and data.next_frame.shape[1:] == (16, 16, 3)
+    # Collected while moving: consecutive frames and backbones differ somewhere.
+    assert np.any(data.frames[:, 2] != data.next_frame)
+    loaded = tiny_run.load_encoder()
+    assert loaded is not None
+    same = jax.tree.map(np.array_equal, loaded[0], pretrained[0])
+    assert all(jax.tree.leaves(same))
+
+
+def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
+    params, norm, _ = pretrained
+    straight = tiny_run.at(tmp_path / "straight").train(params, norm)
+    assert int(straight.update) == tiny_run.cfg.ppo.updates == 4
+    assert int(straight.env_steps) == 4 * 4 * 8
+    part = tiny_run.at(tmp_path / "split")
+    first = part.train(params, norm, max_updates=2)
+    assert int(first.update) == 2
+    resumed = tiny_run.at(tmp_path / "split").train(params, norm, resume=True)
+    assert int(resumed.update) == 4
+    leaves_a = jax.tree.leaves(straight.params)
+    leaves_b = jax.tree.leaves(resumed.params)
+    assert all(np.array_equal(a, b) for a, b in zip(leaves_a, leaves_b, strict=True))
+    assert not all(np.array_equal(a, b) for a, b in
+                   zip(jax.tree.leaves(params), leaves_a, strict=True)), "PPO changed nothing"
+    assert np.array_equal(straight.key, resumed.key)
+    # The checkpoint round trip: config and latest step.
+    cfg, step = ckpt.saved_config(tmp_path / "split")
+    assert cfg == tiny_run.cfg and step == 4
+    rows = (tmp_path / "split" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 4 and rows[0].startswith("update,env_steps")
+    assert (tmp_path / "split" / "learning_curve.png").stat().st_size > 0
+
+
+def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run):
+    params, norm, _ = pretrained
+    s1, m1, _ = evaluate(tiny_run.env, tiny_run.agent, params, norm, 3, greedy=True,
+                         progress=False)
+    s2, _, _ = evaluate(tiny_run.env, tiny_run.agent, params, norm, 3, greedy=True,
+                        progress=False)
+    assert s1 == s2, "greedy evaluation is deterministic"
+    assert s1["trials"] == 3 and 0.0 <= s1["success_rate"] <= 1.0
+    assert {"mean_actions", "tl", "f_max", "f_mean", "exits"} <= set(s1)
+    assert np.all(m1["episode/actions"] <= tiny_run.cfg.max_actions)
+    assert sum(s1["exits"].values()) == 3 and "running" not in s1["exits"]
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--task", "XX9"], "unknown task"),
+    (["--case", "nowhere"], "case"),
+    (["--envs", "0"], "num_envs"),
+    (["--out", "video.avi"], ".gif or .mp4"),
+])
+def test_bad_arguments_stop_before_building(argv, match):
+    with pytest.raises(SystemExit, match=match):
+        train.main(argv)
+
+
+def test_unknown_preset_is_refused():
+    with pytest.raises(SystemExit):
+        train.main(["--config", "huge"])
+
+
+def test_resume_needs_a_checkpoint_of_the_same_config(tmp_path, pretrained, tiny_run):
+    with pytest.raises(SystemExit, match="no checkpoints"):
+        train.main(["--resume", "--logdir", str(tmp_path / "empty")])
+    (tmp_path / "empty2" / "checkpoints").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="holds no checkpoint"):
+        train.main(["--resume", "--logdir", str(tmp_path / "empty2")])
+    params, norm, _ = pretrained
+    run = tiny_run.at(tmp_path / "other")
+    run.train(params, norm, max_updates=1)
+    with pytest.raises(SystemExit, match="another config"):
+        train.main(["--config", "tiny", "--task", "LUL:3", "--resume",
+                    "--logdir", str(tmp_path / "other")])
+    assert json.loads(json.dumps(ckpt.saved_config(tmp_path / "other")[0].to_dict()))
