@@ -48,8 +48,9 @@ def main(argv=None) -> None:
         raise SystemExit(f"evaluate: {err}") from None
 
     from jaxbroncho.agents.evaluation import evaluate
-    from jaxbroncho.agents.pipeline import Run
+    from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
+    use_compilation_cache()
     run = Run(cfg, Path(args.run), progress=not args.json)
     params, norm, env_steps = run.load_agent(step)
     progress = not args.json

@@ -113,8 +113,9 @@ def run(args) -> dict:
                              f"(saved vs asked: {diff})")
 
     from jaxbroncho.agents.evaluation import evaluate
-    from jaxbroncho.agents.pipeline import Run
+    from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
+    use_compilation_cache()
     progress = not args.json
     job = Run(cfg, logdir, progress=progress)
     out: dict = {"task": cfg.task, "case": cfg.case, "config": cfg.preset,

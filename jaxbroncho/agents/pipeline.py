@@ -37,6 +37,21 @@ from jaxbroncho.agents.ppo import TrainState, make_optimizer, make_update
 STAGES = ("all", "1", "2", "3", "eval")
 
 
+def use_compilation_cache() -> None:
+    """Keep XLA's compiled programs in ``$JAXBRONCHO_CACHE/jax`` (unless a cache is set).
+
+    Compiling the env step and the PPO update takes minutes on two cores; a
+    second run of the same config then loads them in seconds.
+    """
+    import os
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    root = os.environ.get("JAXBRONCHO_CACHE", str(Path.home() / ".cache" / "jaxbroncho"))
+    jax.config.update("jax_compilation_cache_dir", str(Path(root) / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
 def make_env(cfg: TrainConfig, airway=None):
     """The ``BronchoEnv`` of a config (the camera at ``cfg.image_size``)."""
     from jaxbroncho.env import BronchoEnv, EnvConfig

@@ -1,0 +1,101 @@
+"""PPO learns: the real agent (encoder + actor-critic) and update on a toy corridor env.
+
+The corridor has the bronchoscopy env's interface (frames + proprio
+observations, 12 actions, ``episode/success`` metrics, truncation), so
+``make_update`` and ``CachedAutoReset`` run unchanged, but a step costs
+nothing to compile: the test checks that the learning machinery learns,
+in seconds. (The real env's learning is measured by ``jaxbroncho.train``,
+docs/agents.md.)
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+
+from jaxbroncho.agents import preset
+from jaxbroncho.agents.data import Normaliser
+from jaxbroncho.agents.networks import Agent
+from jaxbroncho.agents.pipeline import init_params
+from jaxbroncho.agents.ppo import TrainState, make_optimizer, make_update
+from jaxbroncho.env.wrappers import CachedAutoReset
+
+GOAL, LIMIT, SIZE, N_BACKBONE = 4, 16, 16, 8
+
+
+class Corridor(Env):
+    """Action 0 steps forward, 1 back, the other ten do nothing; the goal is 4 steps away.
+
+    Reward: the progress (+-1) and +10 on reaching the goal. Episodes are cut
+    (truncated) after 16 steps. The frame shows the position as a bright column.
+    """
+
+    def _obs(self, x):
+        col = (jnp.arange(SIZE) == 2 * x + 2).astype(jnp.uint8) * 255
+        frame = jnp.broadcast_to(col[None, :, None], (SIZE, SIZE, 3))
+        return {"pixels/frames": jnp.stack([frame] * 3),
+                "proprio": jnp.full((3 * N_BACKBONE,), x / GOAL, jnp.float32)}
+
+    def _metrics(self, x, t):
+        return {"episode/success": (x >= GOAL).astype(jnp.float32),
+                "episode/actions": t.astype(jnp.float32)}
+
+    def reset(self, rng):
+        x = jnp.zeros((), jnp.int32)
+        ps = {"x": x, "t": jnp.zeros((), jnp.int32)}
+        z = jnp.zeros(())
+        return State(pipeline_state=ps, obs=self._obs(x), reward=z, done=z,
+                     metrics=self._metrics(x, ps["t"]), info={"truncation": z})
+
+    def step(self, state, action):
+        x, t = state.pipeline_state["x"], state.pipeline_state["t"] + 1
+        nx = jnp.clip(x + jnp.where(action == 0, 1, jnp.where(action == 1, -1, 0)), 0, GOAL)
+        success = nx >= GOAL
+        timeout = (t >= LIMIT) & ~success
+        reward = (nx - x).astype(jnp.float32) + 10.0 * success
+        info = dict(state.info, truncation=timeout.astype(jnp.float32))
+        return state.replace(pipeline_state={"x": nx, "t": t}, obs=self._obs(nx), reward=reward,
+                             done=(success | timeout).astype(jnp.float32),
+                             metrics=self._metrics(nx, t), info=info)
+
+    @property
+    def observation_size(self):
+        return {"pixels/frames": (3, SIZE, SIZE, 3), "proprio": (3 * N_BACKBONE,)}
+
+    @property
+    def action_size(self):
+        return 12
+
+    @property
+    def backend(self):
+        return "toy"
+
+
+def test_ppo_learns_the_corridor():
+    cfg = preset("tiny")
+    ppo = dataclasses.replace(cfg.ppo, num_envs=16, rollout_steps=16, epochs=4, minibatches=4,
+                              lr=1e-3, encoder_lr=1e-3, hidden=64, layers=2)
+    agent = Agent(cfg.encoder, SIZE, 3 * N_BACKBONE, ppo.hidden, ppo.layers)
+    params = init_params(agent, cfg, jax.random.PRNGKey(0))
+    wrapper = CachedAutoReset(Corridor())
+    tx = make_optimizer(ppo, params)
+    norm = Normaliser(jnp.zeros(3 * N_BACKBONE), jnp.ones(3 * N_BACKBONE))
+    ts = TrainState(params=params, opt_state=tx.init(params),
+                    env_state=wrapper.reset(jax.random.split(jax.random.PRNGKey(1), 16)),
+                    norm=norm, key=jax.random.PRNGKey(2), update=jnp.zeros((), jnp.int32),
+                    env_steps=jnp.zeros((), jnp.int32), ep_return=jnp.zeros(16))
+    update = jax.jit(make_update(agent, wrapper, ppo, tx))
+    rates = []
+    while len(rates) < 60 and not (len(rates) >= 5 and np.mean(rates[-5:]) > 0.9):
+        ts, m = update(ts)
+        rates.append(float(m["success"]) / max(float(m["episodes"]), 1.0))
+    assert int(ts.env_steps) == len(rates) * 16 * 16
+    # A uniform policy reaches the goal in 16 steps about 1% of the time.
+    assert np.mean(rates[:2]) < 0.3, rates
+    assert np.mean(rates[-5:]) > 0.9, rates
+    # The greedy policy walks straight to the goal.
+    obs = Corridor().reset(None).obs
+    logits, _ = agent.apply(ts.params, obs["pixels/frames"][None], obs["proprio"][None])
+    assert int(jnp.argmax(logits[0])) == 0
