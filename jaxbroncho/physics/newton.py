@@ -14,11 +14,15 @@ the bending diagonal, the contact term sum_m J_m^T C_m J_m with C_m =
 dW_m/dp, the stencil's exact depth gradient and normal derivative, so not
 symmetric, from 3x3 suffix sums along the chain, and the geometric stiffness
 of the loads in closed form A_a^T (S_b - tr S_b I) A_b for joints a <= b;
-both are rank 9 above and below the diagonal, so the matrix is two
-(2N, 9) x (9, 2N) products, ``Chain``). A Marquardt damping (mu diag,
-adapted per iteration) handles indefinite Jacobians (buckling); the system
-is solved by LU. Steps are capped per joint and taken by a two-point line
-search (the full step, and the step to just past the first new contact,
+both are rank 9 above and below the diagonal, so the matrix is
+semiseparable, ``Chain``). A Marquardt damping (mu diag, adapted per
+iteration) handles indefinite Jacobians (buckling); the system is solved
+from the generators by block elimination along the chain, from the tip back
+with 2x2 Schur pivots and one step of iterative refinement
+(``Chain.solve``: O(N) per iteration, no dense matrix, no LAPACK call,
+whose batched kernels deadlock XLA's thread pool when two run at once).
+Steps are capped per joint and taken by a two-point line search (the full
+step, and the step to just past the first new contact,
 ``predicted_gap``, or 0.2): the longer that lowers the total potential
 energy (Armijo), else the one that lowers |r|^2 most; iterations stop when
 max |r| < tol + rtol * L sum|W| + k_c eps |p| L sqrt(n_touching).
@@ -82,11 +86,12 @@ class Chain:
 
     Block (j, k) (2 x 2; joints j, k) is gn[j] + geo[j] for j == k,
     up_l[j]^T up_r[k] for j < k and lo_l[j]^T lo_r[k] for j > k; the
-    generators are (N, 9, 2): six rows for the contact term, three for the
-    geometric stiffness, so the whole matrix is two (2N, 9) x (9, 2N)
-    products. gn (N, 2, 2) is the diagonal of the bending and contact part
-    (whose diagonal scales the Marquardt damping), geo (N, 2, 2) that of the
-    geometric part.
+    generators are (N, r, 2) (r = 9 from ``jacobian``: six rows for the
+    contact term, three for the geometric stiffness), so the whole matrix is two
+    (2N, r) x (r, 2N) products, and it is solved in O(N r^2) without forming
+    it (``solve``). gn (N, 2, 2) is the diagonal of the bending and contact
+    part (whose diagonal scales the Marquardt damping), geo (N, 2, 2) that of
+    the geometric part; units N m/rad throughout.
     """
 
     gn: jax.Array
@@ -114,6 +119,139 @@ class Chain:
         """(2N, 2N) the matrix plus mu |diag(gn)| on its diagonal (Marquardt)."""
         dg = jnp.abs(jnp.diagonal(self.gn, axis1=-2, axis2=-1)).reshape(-1)
         return self.matrix() + jnp.diag(mu * dg)
+
+    def diagonal(self, mu):
+        """(N, 2, 2) the damped diagonal blocks D_j = gn[j] + geo[j] + mu |diag(gn[j])|."""
+        dg = jnp.abs(jnp.diagonal(self.gn, axis1=-2, axis2=-1))
+        return self.gn + self.geo + (mu * dg)[:, :, None] * jnp.eye(2, dtype=dg.dtype)
+
+    def matvec(self, mu, x):
+        """(N, 2) the damped matrix times x (N, 2), O(N r) from the generators.
+
+        (M x)_j = D_j x_j + U_j^T g_j + L_j^T f_j with the running sums
+        f_j = sum_{k<j} R_k x_k and g_j = sum_{k>j} V_k x_k (U = up_l,
+        V = up_r, L = lo_l, R = lo_r).
+        """
+        rx = jnp.einsum("jri,ji->jr", self.lo_r, x)
+        vx = jnp.einsum("jri,ji->jr", self.up_r, x)
+        f = jnp.cumsum(rx, axis=0) - rx
+        g = _suffix(vx) - vx
+        return (jnp.einsum("jab,jb->ja", self.diagonal(mu), x)
+                + jnp.einsum("jri,jr->ji", self.up_l, g)
+                + jnp.einsum("jri,jr->ji", self.lo_l, f))
+
+    def factor(self, mu, rhs):
+        """Block elimination of the damped matrix from the tip back, O(N r^2).
+
+        With U = up_l, V = up_r, L = lo_l, R = lo_r, f_k = sum_{j<k} R_j x_j
+        and the tail's response sum_{j>k} V_j x_j = G_k f_{k+1} + h_k
+        (G_{N-1} = 0, h_{N-1} = 0), joint k's equation
+        D_k x_k + U_k^T (G_k f_{k+1} + h_k) + L_k^T f_k = b_k with
+        f_{k+1} = f_k + R_k x_k gives x_k = a_k + B_k f_k, where
+        S_k = D_k + U_k^T G_k R_k (the 2x2 Schur pivot),
+        a_k = S_k^{-1} (b_k - U_k^T h_k), B_k = -S_k^{-1} (U_k^T G_k + L_k^T),
+        and then G_{k-1} = G_k + W_k B_k, h_{k-1} = h_k + W_k a_k with
+        W_k = G_k R_k + V_k. The pivots are not exchanged across joints (no
+        pivoting); a singular pivot gives non-finite output.
+
+        Args:
+          mu: () the Marquardt damping (relative to |diag(gn)|).
+          rhs: (N, 2) b, the first right-hand side, eliminated in the same sweep.
+        Returns:
+          (``ChainFactor``, its solution x (N, 2) for rhs).
+        """
+        r = self.up_l.shape[1]
+        dt = self.gn.dtype
+
+        def back(carry, t):
+            g, h = carry  # (r, r) G_k, (r,) h_k
+            dk, u, v, lo, rk, bk = t
+            ut = u.T
+            gr = _mm(g, rk)
+            sinv = _inv2(dk + _mm(ut, gr))
+            b_k = -_mm(sinv, _mm(ut, g) + lo.T)
+            a_k = _mv(sinv, bk - _mv(ut, h))
+            w = gr + v
+            return (g + _mm(w, b_k), h + _mv(w, a_k)), (sinv, b_k, w, a_k)
+
+        init = (jnp.zeros((r, r), dt), jnp.zeros(r, dt))
+        xs = (self.diagonal(mu), self.up_l, self.up_r, self.lo_l, self.lo_r, rhs)
+        _, (sinv, b_k, w, a_k) = jax.lax.scan(back, init, xs, reverse=True)
+        fac = ChainFactor(sinv=sinv, b=b_k, w=w, u=self.up_l, r=self.lo_r)
+        return fac, fac.forward(a_k)
+
+    def solve(self, mu, b, refine: int = 1):
+        """(N, 2) x with (damped matrix) x = b (N, 2): LAPACK-free, O(N r^2).
+
+        ``factor``, then ``refine`` steps of iterative refinement,
+        x += solve(b - M x) with the generator ``matvec`` (each O(N r)). On
+        damped Jacobians from random rollouts in the default airway one step
+        brings the elimination (no pivoting) to dense LU's accuracy in
+        float32 (residual |Mx - b| / |b| median 9e-7, 99th percentile 1.5e-4,
+        against LU's 7e-7 and 1.4e-4 at mu = 1e-4; docs/physics.md); a
+        second step gains nothing, the matvec's own rounding being the floor.
+        """
+        fac, x = self.factor(mu, b)
+        for _ in range(refine):
+            x = x + fac.solve(b - self.matvec(mu, x))
+        return x
+
+
+def _mm(a, b):
+    """(i, k) @ (k, j) as a multiply and sum: under vmap, XLA on CPU runs these
+    tiny batched products about twice as fast fused as through its dot kernel."""
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def _mv(a, x):
+    """(i, k) @ (k,) as a multiply and sum (see ``_mm``)."""
+    return jnp.sum(a * x[None, :], axis=1)
+
+
+def _inv2(s):
+    """(2, 2) closed-form inverse; a singular s gives inf or nan entries."""
+    det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+    return jnp.stack([jnp.stack([s[1, 1], -s[0, 1]]),
+                      jnp.stack([-s[1, 0], s[0, 0]])]) / det
+
+
+@struct.dataclass
+class ChainFactor:
+    """``Chain.factor``'s elimination, per joint k (N leading): sinv (2, 2)
+    S_k^{-1}, b (2, r) B_k, w (r, 2) W_k, u (r, 2) U_k, r (r, 2) R_k."""
+
+    sinv: jax.Array
+    b: jax.Array
+    w: jax.Array
+    u: jax.Array
+    r: jax.Array
+
+    def forward(self, a):
+        """(N, 2) x_k = a_k + B_k f_k from the base, f_{k+1} = f_k + R_k x_k (f_0 = 0)."""
+
+        def fwd(f, t):
+            ak, bk, rk = t
+            x = ak + _mv(bk, f)
+            return f + _mv(rk, x), x
+
+        _, x = jax.lax.scan(fwd, jnp.zeros(self.u.shape[1], a.dtype), (a, self.b, self.r))
+        return x
+
+    def solve(self, rhs):
+        """(N, 2) the solution for another rhs (N, 2), O(N r).
+
+        a_k = S_k^{-1} (b_k - U_k^T h_k), h_{k-1} = h_k + W_k a_k from the tip
+        (h_{N-1} = 0), then ``forward``.
+        """
+
+        def back(h, t):
+            sinv, w, u, bk = t
+            a = _mv(sinv, bk - _mv(u.T, h))
+            return h + _mv(w, a), a
+
+        _, a = jax.lax.scan(back, jnp.zeros(self.u.shape[1], rhs.dtype),
+                            (self.sinv, self.w, self.u, rhs), reverse=True)
+        return self.forward(a)
 
 
 def jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> Chain:
@@ -241,7 +379,7 @@ class Problem:
         model = self.model
         ch = jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
                       ev.w, model.contact_stiffness)
-        d = jnp.linalg.solve(ch.damped(mu), -ev.r.reshape(-1)).reshape(theta.shape)
+        d = ch.solve(mu, -ev.r)
         d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
         big = jnp.max(jnp.abs(d))
         return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))

@@ -129,8 +129,7 @@ def _search_start(model, grid, state, entry, base, tip_force):
     def rate(active):
         ch = jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
                       (ev_p.dn, ev_p.dphi), ev_p.w, kc)
-        v = jnp.linalg.solve(ch.damped(MU_MIN), -ev_t.r.reshape(-1)).reshape(
-            state.theta.shape)
+        v = ch.solve(MU_MIN, -ev_t.r)
         v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
         return v, predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
 
@@ -352,13 +351,16 @@ def equilibrium(model: RobotModel, grid, lay: rod.Layout, theta: jax.Array,
       dtheta = -J^{-1} dr/dparams, and the problem closure.
     """
     prob = Problem(model, grid, entry, rod.base_frame(entry_dir), tip_force)
-    shape = theta.shape
 
     def tangent_solve(lin, y):
-        # lin is linear: materialise it once (the exact Jacobian of r).
-        eye = jnp.eye(y.size, dtype=y.dtype).reshape(-1, *shape)
-        mat = jax.vmap(lin)(eye).reshape(y.size, y.size).T
-        return jnp.linalg.solve(mat, y.reshape(-1)).reshape(shape)
+        # custom_root's solution is theta itself, so the analytic chain
+        # Jacobian at theta is J; its elimination, refined once against lin
+        # (the exact linearisation of r, O(N)), solves J x = y without
+        # materialising J (2N jvps) or calling LAPACK.
+        ev = prob.eval(theta, lay)
+        fac, x = jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                          ev.w, model.contact_stiffness).factor(0.0, y)
+        return x + fac.solve(y - lin(x))
 
     def residual(t):
         return prob.eval(t, lay).r
