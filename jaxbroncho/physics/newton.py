@@ -14,7 +14,7 @@ the bending diagonal, the contact term sum_m J_m^T C_m J_m with C_m =
 dW_m/dp, the stencil's exact depth gradient and normal derivative, so not
 symmetric, from 3x3 suffix sums along the chain, and the geometric stiffness
 of the loads in closed form A_a^T (S_b - tr S_b I) A_b for joints a <= b;
-both are rank 9 above and below the diagonal, so the matrix is
+together they are rank 6 above and below the diagonal, so the matrix is
 semiseparable, ``Chain``). A Marquardt damping (mu diag, adapted per
 iteration) handles indefinite Jacobians (buckling); the system is solved
 from the generators by block elimination along the chain, from the tip back
@@ -86,8 +86,8 @@ class Chain:
 
     Block (j, k) (2 x 2; joints j, k) is gn[j] + geo[j] for j == k,
     up_l[j]^T up_r[k] for j < k and lo_l[j]^T lo_r[k] for j > k; the
-    generators are (N, r, 2) (r = 9 from ``jacobian``: six rows for the
-    contact term, three for the geometric stiffness), so the whole matrix is two
+    generators are (N, r, 2) (r = 6 from ``jacobian``: the contact term and
+    the geometric stiffness share their rows), so the whole matrix is two
     (2N, r) x (r, 2N) products, and it is solved in O(N r^2) without forming
     it (``solve``). gn (N, 2, 2) is the diagonal of the bending and contact
     part (whose diagonal scales the Marquardt damping), geo (N, 2, 2) that of
@@ -187,8 +187,8 @@ class Chain:
         x += solve(b - M x) with the generator ``matvec`` (each O(N r)). On
         damped Jacobians from random rollouts in the default airway one step
         brings the elimination (no pivoting) to dense LU's accuracy in
-        float32 (residual |Mx - b| / |b| median 9e-7, 99th percentile 1.5e-4,
-        against LU's 7e-7 and 1.4e-4 at mu = 1e-4; docs/physics.md); a
+        float32 (residual |Mx - b| / |b| median 8e-7, 99th percentile 1.4e-4,
+        against LU's 7e-7 and 1.3e-4 at mu = 1e-4; docs/physics.md); a
         second step gains nothing, the matvec's own rounding being the floor.
         """
         fac, x = self.factor(mu, b)
@@ -264,7 +264,8 @@ def jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> Chain:
     needs 3x3 suffix sums, over the elements past b = max(j, k), of C,
     C [p]x, C^T [p]x and [p]x^T C [p]x: rank-6 generators per joint, no
     (M, 2N, 3) tensor. The geometric part is the closed form
-    A_a^T (S_b - tr S_b I) A_b for a < b (rank 3), its transpose below.
+    A_a^T (S_b - tr S_b I) A_b for a < b (rank 3), its transpose below; its
+    generators' rows A are the contact part's, so the sum stays rank 6.
 
     Args:
       touching: (M,) bool, the samples whose normal stiffness counts
@@ -299,11 +300,12 @@ def jacobian(lay, kin, touching, phi, normal, dwall, w, kc) -> Chain:
     q = s - jnp.trace(s, axis1=1, axis2=2)[:, None, None] * jnp.eye(3, dtype=s.dtype)
     qa = q @ axes  # A_a^T Q_b A_b = axes_a^T qa_b
     geo = 0.5 * (_t(axes) @ qa + _t(qa) @ axes)
-    return Chain(gn=gn, geo=geo,
-                  up_l=jnp.concatenate([upper_l, axes], axis=1),
-                  up_r=jnp.concatenate([upper_r, qa], axis=1),
-                  lo_l=jnp.concatenate([lower_l, qa], axis=1),
-                  lo_r=jnp.concatenate([lower_r, axes], axis=1))
+    # The geometric part's generators (axes, qa) share the rows of axes with
+    # the contact part's, so both fold into rank 6: the rows of axes pair
+    # with upper_r[3:] + qa above the diagonal, with lower_l[3:] + qa below.
+    pad = jnp.concatenate([jnp.zeros_like(qa), qa], axis=1)
+    return Chain(gn=gn, geo=geo, up_l=upper_l, up_r=upper_r + pad,
+                 lo_l=lower_l + pad, lo_r=lower_r)
 
 
 @struct.dataclass
