@@ -217,10 +217,14 @@ def bench_render(args) -> dict:
 
 
 def bench_env(args) -> dict:
-    """Full environment steps per second (``jaxbroncho.env.bench``)."""
-    from jaxbroncho.env.bench import bench_env as run
+    """Full environment steps per second (``jaxbroncho.env.bench``); with
+    ``--autoreset``, what the training auto-reset adds per step
+    (``bench_autoreset``, for a ``--rollout``-step rollout)."""
+    from jaxbroncho.env import bench as env_bench
 
-    return run(args.batch, args.steps)
+    if args.autoreset:
+        return env_bench.bench_autoreset(args.batch, args.steps, args.rollout)
+    return env_bench.bench_env(args.batch, args.steps)
 
 
 COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env}
@@ -254,6 +258,11 @@ def main(argv=None):
                     help="physics: endoscope elements (default RobotConfig's, 12)")
     ap.add_argument("--stages", action="store_true",
                     help="physics: also time each solver stage (~2 min more)")
+    ap.add_argument("--autoreset", action="store_true",
+                    help="env: time the cached auto-reset's step and refresh against the "
+                         "plain step (and ResampleAutoReset's step)")
+    ap.add_argument("--rollout", type=_count(1), default=None,
+                    help="env --autoreset: rollout length per refresh (default 32)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
     given = {"--warmup": args.warmup is not None, "--n-sheath": args.n_sheath is not None,
@@ -262,8 +271,14 @@ def main(argv=None):
     if args.what != "physics" and physics_only:
         verb = "apply" if len(physics_only) > 1 else "applies"
         ap.error(f"{', '.join(physics_only)} only {verb} to 'physics', not {args.what!r}")
+    if args.what != "env" and args.autoreset:
+        ap.error(f"--autoreset only applies to 'env', not {args.what!r}")
+    if args.rollout is not None and not args.autoreset:
+        ap.error("--rollout only applies to 'env --autoreset'")
     if args.warmup is None:
         args.warmup = 20
+    if args.rollout is None:
+        args.rollout = 32
     out = COMMANDS[args.what](args)
     if not args.json:
         for k, v in out.items():

@@ -13,6 +13,9 @@ from jaxbroncho import bench
     (["env", "--stages"], "--stages only applies to 'physics', not 'env'"),
     (["render", "--warmup", "3"], "--warmup only applies to 'physics', not 'render'"),
     (["env", "--n-sheath", "8", "--n-endo", "4"], "--n-sheath, --n-endo only apply to"),
+    (["physics", "--autoreset"], "--autoreset only applies to 'env', not 'physics'"),
+    (["env", "--rollout", "16"], "--rollout only applies to 'env --autoreset'"),
+    (["env", "--autoreset", "--rollout", "0"], "--rollout: 0 must be >= 1"),
     (["tensile"], "invalid choice: 'tensile'"),
 ])
 def test_bad_arguments_are_refused_with_their_name(argv, message, capsys):
