@@ -60,6 +60,9 @@ class EnvState:
       stiffness: (2,) float: Young's modulus factors (sheath, endoscope).
       last_action: () int32: the action of the last step, after the prior
         (-1 on reset).
+      brightness: () float in [0, 1]: the latest frame's mean intensity
+        (``_frame``; kept here so that every state, not only the metrics that
+        a caller may drop, holds a second use of the shaded image).
     """
 
     robot: physics.RobotState
@@ -73,6 +76,7 @@ class EnvState:
     reason: jax.Array
     stiffness: jax.Array
     last_action: jax.Array
+    brightness: jax.Array
 
 
 class BronchoEnv(Env):
@@ -184,6 +188,7 @@ class BronchoEnv(Env):
             reason=jnp.asarray(EXIT_NONE, jnp.int32),
             stiffness=stiffness,
             last_action=jnp.asarray(-1, jnp.int32),
+            brightness=brightness,
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -242,6 +247,7 @@ class BronchoEnv(Env):
             force_sum=es.force_sum + f_now,
             reason=reason,
             last_action=action.astype(jnp.int32),
+            brightness=brightness,
         )
         info = dict(state.info)
         info.update(truncation=truncation, action_clipped=clipped.astype(jnp.float32), terms=terms)
@@ -327,6 +333,11 @@ class BronchoEnv(Env):
         per output byte, unvectorised (1.1 s of a 2.0 s step at batch 1024;
         docs/env.md). With two uses, the image is materialised once (shading
         is too expensive to duplicate) and the conversion is a cheap copy.
+        The mean goes into ``EnvState.brightness`` as well as the metrics:
+        a caller that keeps only the state and observation (the cached
+        auto-reset's ``refresh``) would otherwise let XLA drop it, and the
+        reset's three-frame stack then shaded every byte three times (9.1 of
+        9.5 s of a batch-128 refresh, docs/env.md).
         """
         pos, rot = physics.tip_pose(model, robot)
         rgb, _ = render(self.camera, self.field, pos, rot)

@@ -11,7 +11,8 @@ truncation so that GAE can bootstrap truncated episodes:
   draws them anew for the whole batch once per rollout, so a step costs
   little more than the env's own step;
 - ``ResampleAutoReset``: a full reset for every environment at every step,
-  selected where an episode ended.
+  selected where an episode ended (1.55 plain steps' time per step at batch
+  128, docs/env.md).
 """
 
 from __future__ import annotations
