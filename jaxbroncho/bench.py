@@ -39,7 +39,7 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
       (``solver._search_start``: one forward-mode evaluation, two linear
       solves for the predicted move, one evaluation of the guess);
     - ``newton_iteration``: one Newton iteration of the stall search with
-      every lane iterating (Jacobian, LU solve, three line-search
+      every lane iterating (Jacobian, chain solve, two line-search
       evaluations), from the start plus 1 and plus 4 iterations;
     - ``tail``: the stall search under its batch rule minus the start and
       four iterations for all lanes (the robots that need more than four
@@ -47,7 +47,11 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
     - ``finish``: the full step minus the stall search (implicit-derivative
       wrapper, final evaluation, new state);
     - ``lu_solve``: one batched dense solve of the (2N, 2N) damped Jacobians
-      of these states alone (LAPACK ``getrf`` per matrix).
+      of these states alone (LAPACK ``getrf`` per matrix), the solver's
+      before ``Chain.solve``;
+    - ``chain_solve``: the same systems solved from their generators
+      (``newton.Chain.solve``, O(N) elimination and one refinement step, as
+      the solver does it now).
 
     Medians of ``repeats`` calls damp the noise of a shared machine (10%
     between runs is common) without removing it. The differences mean
@@ -62,7 +66,8 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
       repeats: timed calls per stage (>= 1).
     Returns:
       dict of floats, us per robot: ``step``, ``search_start``,
-      ``newton_iteration``, ``tail``, ``finish``, ``lu_solve``, and ``batch``.
+      ``newton_iteration``, ``tail``, ``finish``, ``lu_solve``, ``chain_solve``
+      and ``batch``.
     """
     from jaxbroncho.physics import newton, rod, solver
     from jaxbroncho.physics.robot import apply_action, step
@@ -92,14 +97,14 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
     def full(st, a):
         return step(model, grid, st, a, entry, entry_dir)
 
-    def matrix(st, a):
+    def system(st, a):
         st = apply_action(model, st, a)
         lay = rod.layout(model, st.solved_actuation)
         prob = newton.Problem(model, grid, entry, base, tip_force)
         ev = prob.eval(st.theta, lay)
         ch = newton.jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
                              ev.w, model.contact_stiffness)
-        return ch.damped(newton.MU_START), -ev.r.reshape(-1)
+        return ch, -ev.r
 
     def timed(f, *args):
         return _median_seconds(jax.jit(jax.vmap(f)), args, repeats) / batch * 1e6
@@ -109,8 +114,10 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
     t_one = timed(lambda st, a: iterate(st, a, 1), states, actions)
     t_four = timed(lambda st, a: iterate(st, a, 4), states, actions)
     t_search = timed(search, states, actions)
-    mats, rhs = jax.jit(jax.vmap(matrix))(states, actions)
-    t_lu = timed(jnp.linalg.solve, mats, rhs)
+    chains, rhs = jax.jit(jax.vmap(system))(states, actions)
+    mats = jax.jit(jax.vmap(lambda ch: ch.damped(newton.MU_START)))(chains)
+    t_lu = timed(jnp.linalg.solve, mats, rhs.reshape(batch, -1))
+    t_chain = timed(lambda ch, b: ch.solve(newton.MU_START, b), chains, rhs)
     return {
         "batch": batch,
         "step": t_step,
@@ -119,6 +126,7 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
         "tail": t_search - t_four,
         "finish": t_step - t_search,
         "lu_solve": t_lu,
+        "chain_solve": t_chain,
     }
 
 
