@@ -235,7 +235,15 @@ def bench_env(args) -> dict:
     return env_bench.bench_env(args.batch, args.steps)
 
 
-COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env}
+def bench_train(args) -> dict:
+    """PPO training env-steps per second, the update included (``jaxbroncho.agents.bench``)."""
+    from jaxbroncho.agents.bench import bench_train as run
+
+    return run(args.batch, args.steps)
+
+
+COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env,
+            "train": bench_train}
 
 
 def _count(lo: int):

@@ -16,6 +16,7 @@ from jaxbroncho import bench
     (["physics", "--autoreset"], "--autoreset only applies to 'env', not 'physics'"),
     (["env", "--rollout", "16"], "--rollout only applies to 'env --autoreset'"),
     (["env", "--autoreset", "--rollout", "0"], "--rollout: 0 must be >= 1"),
+    (["train", "--stages"], "--stages only applies to 'physics', not 'train'"),
     (["tensile"], "invalid choice: 'tensile'"),
 ])
 def test_bad_arguments_are_refused_with_their_name(argv, message, capsys):
