@@ -56,11 +56,14 @@ class Airway:
         spec = tasks_lib.task_spec(name)
         return tasks_lib.reference_path(self.tree, tasks_lib.select_target(self.tree, spec))
 
-    def mesh(self, factor: int = 2):
-        """The lumen surface as a watertight ``trimesh.Trimesh`` (see ``mesh.py``)."""
+    def mesh(self, factor: int = 2, progress: bool = True):
+        """The lumen surface as a watertight ``trimesh.Trimesh`` (see ``mesh.py``).
+
+        ``progress`` shows the SDF sampling's progress bar on stderr.
+        """
         from jaxbroncho.airways.mesh import grid_mesh
 
-        return grid_mesh(self.grid, factor)
+        return grid_mesh(self.grid, factor, progress)
 
 
 def tree_capsules(tree: AirwayTree, blend: float) -> sdf_lib.Capsules:
@@ -103,12 +106,15 @@ def _save_grid(path: Path, grid: sdf_lib.SDFGrid) -> None:
     os.replace(tmp, path)  # atomic: a killed bake never leaves a broken cache
 
 
-def build_airway(config: AirwayConfig | str = "default", cache: bool = True) -> Airway:
+def build_airway(
+    config: AirwayConfig | str = "default", cache: bool = True, progress: bool = True
+) -> Airway:
     """Grow, bake and assemble one anatomy.
 
     Args:
       config: an ``AirwayConfig`` or the name of a case ('default', 'case1'...).
       cache: reuse (and store) the baked grid in ``$JAXBRONCHO_CACHE``.
+      progress: show the bake's progress bar on stderr (only when it bakes).
     Raises:
       ValueError: for an unknown case or a grid that would exceed
         ``config.max_grid_bytes``.
@@ -121,7 +127,7 @@ def build_airway(config: AirwayConfig | str = "default", cache: bool = True) -> 
     if grid is None:
         try:
             grid = sdf_lib.bake_capsules(caps, spacing=cfg.grid_spacing, band=cfg.grid_band,
-                                         max_bytes=cfg.max_grid_bytes)
+                                         max_bytes=cfg.max_grid_bytes, progress=progress)
         except sdf_lib.GridTooLarge as err:
             raise ValueError(
                 f"AirwayConfig.grid_spacing = {cfg.grid_spacing} m needs {err.nbytes / 2**30:.2f} "

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 BRICK = 8  # cells per brick edge
 APRON = BRICK + 1  # samples per brick edge (cells + 1)
@@ -388,6 +389,7 @@ def bake_capsules(
     far: float | None = None,
     dtype=np.float32,
     max_bytes: int | None = None,
+    progress: bool = True,
 ) -> SDFGrid:
     """Bake the analytic SDF of ``caps`` to a two-level sparse brick grid.
 
@@ -407,6 +409,8 @@ def bake_capsules(
       far: clamp value (default ``band + 8 * spacing``), metres.
       dtype: storage dtype of the pool.
       max_bytes: refuse (``GridTooLarge``) before filling a larger grid.
+      progress: show a progress bar of branches done on stderr (the default
+        airway's 511 branches take minutes).
     Returns:
       the grid.
     """
@@ -439,7 +443,8 @@ def bake_capsules(
     # 1. Classify coarse bricks by the hard-min distance at their centres
     #    (1-Lipschitz, and the smooth union lies within kmax / 4 below it).
     dmin = np.full(shape, np.inf)
-    for i in range(a.shape[0]):
+    for i in tqdm(range(a.shape[0]), desc="SDF bricks", unit="branch", disable=not progress,
+                  leave=False):
         blo, bhi = box(i, band + half_diag + kmax)
         sub = dmin[blo[0] : bhi[0], blo[1] : bhi[1], blo[2] : bhi[2]]
         idx = np.stack(
@@ -481,7 +486,8 @@ def bake_capsules(
     acc = np.full((len(brick_h), APRON**3), far, np.float32)
 
     # 2. Fold branches in order over the bricks within reach of each.
-    for i in range(a.shape[0]):
+    for i in tqdm(range(a.shape[0]), desc="SDF bake", unit="branch", disable=not progress,
+                  leave=False):
         reach = band + 3.0 * max(k[i], k_out) + half_diag
         blo, bhi = box(i, reach)
         ent = _box_ids(table, blo, bhi)

@@ -93,6 +93,8 @@ class BronchoEnv(Env):
       airways: the anatomies to randomise over, already built (overrides
         ``airway`` and ``config.anatomies``; baked with the same grid
         settings).
+      progress: show progress bars on stderr while the airways bake and
+        the contact and render fields are built.
 
     With several anatomies they sit side by side in one grid
     (``airways.combine_grids``): anatomy k's world frame is moved by
@@ -106,12 +108,13 @@ class BronchoEnv(Env):
         robot: physics.RobotConfig = physics.RobotConfig(),
         camera: CameraConfig | None = None,
         airways: list[Airway] | None = None,
+        progress: bool = True,
     ):
         self.config = config
         if airways is None:
-            first = airway if airway is not None else build_airway(config.case)
+            first = airway if airway is not None else build_airway(config.case, progress=progress)
             more = anatomy_configs(first.config, config.anatomies)[1:]
-            airways = [first] + [build_airway(c) for c in more]
+            airways = [first] + [build_airway(c, progress=progress) for c in more]
         if not airways:
             raise ValueError("BronchoEnv needs at least one airway")
         self.airways = list(airways)
@@ -133,9 +136,9 @@ class BronchoEnv(Env):
         self._anatomy_rows = jnp.asarray(counts, jnp.int32)
         # The physics' own baked wall field (distance and gradient, one read
         # per contact sample; a few seconds to build).
-        self.contact = physics.contact_field(self.grid)
+        self.contact = physics.contact_field(self.grid, progress=progress)
         # The renderer's own compact copy of the SDF (cache-friendly, float16).
-        self.field = render_grid_from_sdf(self.grid, layout="cells")
+        self.field = render_grid_from_sdf(self.grid, layout="cells", progress=progress)
 
     # -- the Brax contract ---------------------------------------------------
     @property

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 from jaxbroncho.airways.sdf import SDFGrid, grid_distance, grid_distance_and_gradient
 
@@ -55,7 +56,8 @@ class ContactField:
     data: jax.Array
 
 
-def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256) -> ContactField:
+def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256,
+                  progress: bool = True) -> ContactField:
     """Bake the ``ContactField`` of an SDF grid (once per airway, not traced).
 
     The lattice spacing is twice the grid's fine spacing (its coarse brick
@@ -69,6 +71,7 @@ def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256) -> Conta
       grid: the airway SDF.
       reach: m, the lumen depth below which nothing can touch.
       chunk: bricks per compiled lookup batch (memory only).
+      progress: show a progress bar of bricks done on stderr.
     """
     table = np.asarray(grid.table)
     h = 2.0 * float(grid.spacing)
@@ -78,17 +81,24 @@ def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256) -> Conta
     ax = np.arange(-1, _APRON + 1)
     local = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)  # (11**3, 3)
 
-    def lookup(corner):  # (3,) lattice index of a brick's point (0, 0, 0) -> (11, 11, 11)
+    def lookup(g, corner):  # (3,) lattice index of a brick's point (0, 0, 0) -> (11, 11, 11)
         pts = origin + (corner[None, :] + local) * h
-        d = jax.vmap(lambda q: grid_distance(grid, q))(pts.astype(jnp.float32))
+        d = jax.vmap(lambda q: grid_distance(g, q))(pts.astype(jnp.float32))
         return d.reshape((_APRON + 2,) * 3)
 
-    corners = jnp.asarray(ids * _BRICK, jnp.float32)
+    # One compiled lookup kernel, called per chunk of bricks from Python so
+    # the bar counts bricks done; the grid is an argument, not a constant
+    # compiled into the program.
+    lookup_chunk = jax.jit(jax.vmap(lookup, in_axes=(None, 0)))
     pad = (-len(ids)) % chunk
-    corners = jnp.concatenate([corners, jnp.zeros((pad, 3), jnp.float32)])
-    # lax.map runs one compiled lookup kernel per chunk of bricks.
-    d = jax.lax.map(lambda c: jax.vmap(lookup)(c), corners.reshape(-1, chunk, 3))
-    d = np.asarray(d).reshape(-1, _APRON + 2, _APRON + 2, _APRON + 2)[: len(ids)]
+    corners = np.concatenate([ids * _BRICK, np.zeros((pad, 3), ids.dtype)]).astype(np.float32)
+    d = np.empty((len(corners),) + (_APRON + 2,) * 3, np.float32)
+    with tqdm(total=len(ids), desc="contact field", unit="brick", disable=not progress,
+              leave=False) as bar:
+        for s in range(0, len(corners), chunk):
+            d[s:s + chunk] = np.asarray(lookup_chunk(grid, jnp.asarray(corners[s:s + chunk])))
+            bar.update(min(chunk, len(ids) - s))
+    d = d[: len(ids)]
     val = d[:, 1:-1, 1:-1, 1:-1]
     grad = np.stack([d[:, 2:, 1:-1, 1:-1] - d[:, :-2, 1:-1, 1:-1],
                      d[:, 1:-1, 2:, 1:-1] - d[:, 1:-1, :-2, 1:-1],

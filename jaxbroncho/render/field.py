@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 from jaxbroncho.airways.sdf import (
     Capsules,
@@ -236,6 +237,7 @@ def bake_render_grid(
     dtype=jnp.float16,
     layout: str = "pool",
     chunk: int = 1 << 18,
+    progress: bool = True,
 ) -> RenderGrid:
     """Sample any distance field into the renderer's brick grid.
 
@@ -258,6 +260,7 @@ def bake_render_grid(
       dtype: float16 or float32 storage.
       layout: "pool" (9**3 samples a brick) or "cells" (8 corners a cell).
       chunk: points per evaluation call.
+      progress: show a progress bar of bricks sampled on stderr.
     Returns:
       the grid.
     """
@@ -287,6 +290,8 @@ def bake_render_grid(
     far = float(max(2.0 * band, 4.0 * spacing))
     per = max(1, chunk // APRON**3)  # bricks per pass
     kept_coords, kept_vals = [], []
+    bar = tqdm(total=len(active), desc="render field", unit="brick", disable=not progress,
+               leave=False)
     for s in range(0, len(active), per):
         part = active[s:s + per]
         pts = (origin + (part[:, None, :] * BRICK + local[None]) * spacing).reshape(-1, 3)
@@ -295,6 +300,8 @@ def bake_render_grid(
         keep = vals.min(axis=(1, 2, 3)) <= band
         kept_coords.append(part[keep])
         kept_vals.append(vals[keep])
+        bar.update(len(part))
+    bar.close()
     coords = np.concatenate(kept_coords + [np.zeros((0, 3), int)])
     vals = np.concatenate(kept_vals + [np.zeros((0, APRON, APRON, APRON), np.float32)])
     n = len(coords)
