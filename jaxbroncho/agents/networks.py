@@ -281,7 +281,14 @@ class Agent(nn.Module):
         self.critic = MLP(self.hidden, self.layers, 1)
 
     def __call__(self, frames, proprio):
-        s = self.encoder(frames, proprio)
+        return self.heads(self.encode(frames, proprio))
+
+    def encode(self, frames, proprio):
+        """The state s (B, state_size) the actor and critic see."""
+        return self.encoder(frames, proprio)
+
+    def heads(self, s):
+        """(logits (B, 12), value (B,)) of states s (B, state_size)."""
         return self.actor(s), self.critic(s)[..., 0]
 
     def stage1(self, frames, proprio):

@@ -69,6 +69,16 @@ def policy_apply(agent: Agent, params, norm: Normaliser, obs: dict):
     return agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]))
 
 
+def encode_apply(agent: Agent, params, norm: Normaliser, obs: dict):
+    """The states s (B, state_size) of a batched observation dict."""
+    return agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]), method=Agent.encode)
+
+
+def heads_apply(agent: Agent, params, s):
+    """(logits (B, 12), value (B,)) of states s (B, state_size)."""
+    return agent.apply(params, s, method=Agent.heads)
+
+
 def gae(reward, value, done, truncation, v_final, last_value, gamma, lam):
     """Generalised advantage estimation over a rollout (time-major).
 
@@ -96,10 +106,14 @@ def gae(reward, value, done, truncation, v_final, last_value, gamma, lam):
 def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig):
     """The PPO loss of one minibatch; (() loss, parts dict).
 
-    batch: obs (dict of (M, ...)), action (M,) int, logp (M,) old log-probs,
+    batch: obs (dict of (M, ...)) or, for a frozen encoder, state (M, state_size)
+    (the rollout's encoded states), action (M,) int, logp (M,) old log-probs,
     adv (M,) raw advantages, target (M,) value targets.
     """
-    logits, value = policy_apply(agent, params, norm, batch["obs"])
+    if "state" in batch:  # a frozen encoder's states, stored by the rollout
+        logits, value = heads_apply(agent, params, batch["state"])
+    else:
+        logits, value = policy_apply(agent, params, norm, batch["obs"])
     logp_all = jax.nn.log_softmax(logits)
     logp = jnp.take_along_axis(logp_all, batch["action"][:, None], axis=1)[:, 0]
     adv = batch["adv"]
@@ -128,11 +142,16 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     """
     T, B = cfg.rollout_steps, cfg.num_envs
     n_mb = cfg.minibatches
+    # A frozen encoder gives the same states in every epoch: the rollout keeps
+    # them (B x state_size floats a step, not the frames) and the SGD runs
+    # the actor and critic alone, with no CNN forward or backward.
+    frozen = cfg.freeze_encoder or cfg.encoder_lr == 0
 
     def rollout_step(carry, _):
         params, norm, es, key, ep_ret = carry
         key, k_act = jax.random.split(key)
-        logits, value = policy_apply(agent, params, norm, es.obs)
+        s = encode_apply(agent, params, norm, es.obs)
+        logits, value = heads_apply(agent, params, s)
         action = jax.random.categorical(k_act, logits)
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], axis=1)[:, 0]
         nxt = wrapper.step(es, action)
@@ -152,8 +171,9 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
             "reward": jnp.mean(nxt.reward),
         }
         ep_ret = jnp.where(done > 0, 0.0, ep_ret)
-        tr = {"obs": es.obs, "action": action, "logp": logp, "value": value,
-              "reward": nxt.reward, "done": done, "trunc": trunc, "v_final": v_final}
+        tr = {"state": s} if frozen else {"obs": es.obs}
+        tr.update({"action": action, "logp": logp, "value": value,
+                   "reward": nxt.reward, "done": done, "trunc": trunc, "v_final": v_final})
         return (params, norm, nxt, key, ep_ret), (tr, stats)
 
     def sgd(params, opt_state, norm, data, key):
@@ -172,10 +192,15 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
                 parts["grad_norm"] = optax.global_norm(g)
                 return (optax.apply_updates(params, upd), opt_state), parts
 
-            return jax.lax.scan(step, (params, opt_state), mbs)
+            return jax.lax.scan(step, (params, opt_state), mbs, unroll=True)
 
+        # Both loops unrolled: XLA:CPU runs the CNN's gradient convolutions
+        # inside a while loop's body ~14x slower than the same ops outside
+        # one (jax-ml/jax#12868; measured here: 13.3 s against 0.9 s per
+        # minibatch of 256), so the 'epochs x minibatches' steps are laid
+        # out flat in the one program at the cost of compiling each.
         (params, opt_state), parts = jax.lax.scan(
-            epoch, (params, opt_state), jax.random.split(key, cfg.epochs))
+            epoch, (params, opt_state), jax.random.split(key, cfg.epochs), unroll=True)
         return params, opt_state, jax.tree.map(jnp.mean, parts)
 
     def update(ts: TrainState):
@@ -186,8 +211,8 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
         last_value = policy_apply(agent, ts.params, ts.norm, es.obs)[1]
         adv, target = gae(tr["reward"], tr["value"], tr["done"], tr["trunc"], tr["v_final"],
                           last_value, cfg.gamma, cfg.gae_lambda)
-        data = {"obs": tr["obs"], "action": tr["action"], "logp": tr["logp"], "adv": adv,
-                "target": target}
+        data = {"action": tr["action"], "logp": tr["logp"], "adv": adv, "target": target}
+        data.update({k: tr[k] for k in ("state", "obs") if k in tr})
         params, opt_state, parts = sgd(ts.params, ts.opt_state, ts.norm, data, k_sgd)
         metrics = {k: jnp.sum(v) for k, v in stats.items() if k != "reward"}
         metrics["rollout/reward"] = jnp.mean(stats["reward"])

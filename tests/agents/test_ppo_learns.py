@@ -13,6 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from brax.envs.base import Env, State
 
 from jaxbroncho.agents import preset
@@ -73,10 +74,13 @@ class Corridor(Env):
         return "toy"
 
 
-def test_ppo_learns_the_corridor():
+@pytest.mark.parametrize("freeze", [False, True], ids=["fine-tuned", "frozen"])
+def test_ppo_learns_the_corridor(freeze):
+    """Both SGD paths learn: through the encoder, and (frozen) on the rollout's stored states."""
     cfg = preset("tiny")
     ppo = dataclasses.replace(cfg.ppo, num_envs=16, rollout_steps=16, epochs=4, minibatches=4,
-                              lr=1e-3, encoder_lr=1e-3, hidden=64, layers=2)
+                              lr=1e-3, encoder_lr=1e-3, hidden=64, layers=2,
+                              freeze_encoder=freeze)
     agent = Agent(cfg.encoder, SIZE, 3 * N_BACKBONE, ppo.hidden, ppo.layers)
     params = init_params(agent, cfg, jax.random.PRNGKey(0))
     wrapper = CachedAutoReset(Corridor())
@@ -99,3 +103,6 @@ def test_ppo_learns_the_corridor():
     obs = Corridor().reset(None).obs
     logits, _ = agent.apply(ts.params, obs["pixels/frames"][None], obs["proprio"][None])
     assert int(jnp.argmax(logits[0])) == 0
+    same = jax.tree.map(np.array_equal, params["params"]["encoder"],
+                        ts.params["params"]["encoder"])
+    assert all(jax.tree.leaves(same)) == freeze
