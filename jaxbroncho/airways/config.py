@@ -1,8 +1,9 @@
 """Airway configuration, reference tables and the named anatomies.
 
 Owns the frozen ``AirwayConfig`` (validated once, at construction), the
-Weibel and Horsfield tables of ../shared/ANATOMY.md, the lobe labels and the
-named cases. Knows nothing of SDFs, robots or rendering.
+reference tables of Weibel's symmetric model (Weibel 1963, Morphometry of the
+Human Lung) and Horsfield's asymmetric one, the lobe labels and the named
+cases. Knows nothing of SDFs, robots or rendering.
 """
 
 from __future__ import annotations

@@ -114,7 +114,7 @@ def _lift(v: np.ndarray, deg: float) -> np.ndarray:
 
 # Central airways template (metres, degrees from -z and azimuth from +x):
 # name, theta, phi, length, diameter, territory lobes. Right main bronchus
-# short, wide and steep; left long, narrow and flat (ANATOMY.md).
+# short, wide and steep; left long, narrow and flat (standard anatomy).
 _MAIN_BRONCHI = (
     ("RMB", 25.0, 185.0, 0.025, 14e-3, (RUL, RML, RLL)),
     ("LMB", 45.0, -5.0, 0.05, 11e-3, (LUL, LLL)),

@@ -43,8 +43,9 @@ def _check(name: str, value: float, lo: float, hi: float, lo_open: bool = True) 
 class RobotConfig:
     """Dual-segment robot: outer sheath and inner endoscope on one centreline.
 
-    Material and section values are the paper's (section III-A); diameters are
-    the annular sections they imply (ANATOMY.md). The deployed rod is split into
+    Material and section values are the paper's (Zhao et al., BronchoCopilot,
+    section III-A); the diameters are those of the annular sections that its
+    areas and second moments imply. The deployed rod is split into
     ``n_sheath`` equal elements over the sheath's insertion and ``n_endo`` equal
     elements over the endoscope's extension beyond the sheath tip.
 
