@@ -334,13 +334,13 @@ class BronchoEnv(Env):
         use of the float image, XLA fuses all of the shading into the uint8
         conversion and the frame stack's concatenate and evaluates it once
         per output byte, unvectorised (1.1 s of a 2.0 s step at batch 1024;
-        docs/env.md). With two uses, the image is materialised once (shading
+        docs/log/env.md). With two uses, the image is materialised once (shading
         is too expensive to duplicate) and the conversion is a cheap copy.
         The mean goes into ``EnvState.brightness`` as well as the metrics:
         a caller that keeps only the state and observation (the cached
         auto-reset's ``refresh``) would otherwise let XLA drop it, and the
         reset's three-frame stack then shaded every byte three times (9.1 of
-        9.5 s of a batch-128 refresh, docs/env.md).
+        9.5 s of a batch-128 refresh, docs/log/env.md).
         """
         pos, rot = physics.tip_pose(model, robot)
         rgb, _ = render(self.camera, self.field, pos, rot)

@@ -100,7 +100,7 @@ class ExplorerConfig:
       are ruled out [rad] (10 turns it off). The one-step look-ahead cannot
       see how the sheath's bend at the hand-over sets up the endoscope's
       later turns: on UL5 a sheath bent 0.8 rad sends the endoscope into the
-      wall two junctions on (docs/env.md).
+      wall two junctions on (docs/log/env.md).
     w_sheath_planar: cost of a sheath bent in both planes, per step of bend
       (``step_bend``) in the lesser one [-]: on UL5, under the cap, a sheath
       bent (0.6, 0.2) rad at the hand-over failed in 10 trials of 10.

@@ -47,7 +47,7 @@ class CameraConfig:
         Steps that overshoot the wall are undone (enhanced sphere tracing).
         1 (the default) traces plainly, which on CPU is faster per step than
         the relaxed loop's extra state is worth once the cone pre-pass has
-        crossed the open lumen (docs/render.md).
+        crossed the open lumen (docs/log/render.md).
       hit_tol: metres, > 0: a ray counts as a hit when its final |SDF| is
         below this. Rays that graze a wall creep along it and may end a
         little short of it; they are hits (shaded where they stopped), not

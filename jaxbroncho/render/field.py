@@ -118,7 +118,7 @@ class RenderGrid:
         and masks for the brick arithmetic and one scalar read a corner:
         under vmap, (3,)- and (8,)-vectors become (N, 3) and (N, 8) arrays
         whose strided minor axis keeps XLA:CPU from fusing the lookup into
-        one vectorised loop (docs/render.md measures the difference).
+        one vectorised loop (docs/log/render.md measures the difference).
         ``one_read`` (cells layout) reads the eight corners as one (8,) row
         instead: outside a loop, where the corners feed several kernels,
         XLA:CPU would otherwise run eight gathers, each missing the cache.

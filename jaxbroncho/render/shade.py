@@ -119,7 +119,7 @@ def value_noise(x: jax.Array) -> jax.Array:
     multiplier`` per axis, so the next corner's term is one addition. Written
     on scalars, not (3,) or (8,) vectors: under vmap those become arrays
     with a short strided minor axis, and XLA:CPU then runs the noise as many
-    small unfused loops (about 20x slower, docs/render.md).
+    small unfused loops (about 20x slower, docs/log/render.md).
     """
     a, w = [], []
     for k in range(3):
