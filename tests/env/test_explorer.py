@@ -1,4 +1,12 @@
-"""The explorer's geometry and the bending convention it relies on."""
+"""The explorer's geometry and the bending convention it relies on.
+
+The explorers are called through functions jitted once for the file (``look``), with
+the task table and the explorer's settings as arguments: each eager call of the
+look-ahead traced its eight solves anew, and each setting or moved path compiled again.
+"""
+
+import collections
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -30,47 +38,109 @@ def test_aim_point_walks_along_the_path():
     np.testing.assert_allclose(np.asarray(end), [0.03, 0.0, -0.05], atol=1e-6)
 
 
+# One compilation of the free-space step for every bend below (eagerly, each call
+# traced and compiled the solver's loops again).
+_free_step = jax.jit(physics.step)
+
+
 @pytest.mark.parametrize("offset, column", [(BENDX_POS, 0), (BENDY_POS, 1)])
 def test_bend_actions_turn_the_tip_towards_their_axis(offset, column):
     model = physics.make_model(physics.RobotConfig(n_sheath=10, n_endo=4))
     grid = physics.free_space_grid()
     entry, down = jnp.zeros(3), jnp.array([0.0, 0.0, -1.0])
-    s0 = physics.init_state(model, grid, entry, down)
+    s0 = jax.jit(physics.init_state)(model, grid, entry, down)
     _, r0 = physics.tip_pose(model, s0)
     for action in (offset, offset + 6):  # sheath, then endoscope
-        s1 = physics.step(model, grid, s0, jnp.int32(action), entry, down)
+        s1 = _free_step(model, grid, s0, jnp.int32(action), entry, down)
         _, r1 = physics.tip_pose(model, s1)
         turn = np.asarray(r0).T @ np.asarray(r1[:, 2] - r0[:, 2])
         assert turn[column] > 0.02 and abs(turn[1 - column]) < 1e-3 * turn[column] + 1e-6
 
 
-def test_explorer_inserts_when_aligned_and_bends_otherwise(env, first_state):
+_Settings = collections.namedtuple(
+    "_Settings", [f.name for f in dataclasses.fields(ExplorerConfig)])
+
+
+def _traced(cfg: ExplorerConfig) -> _Settings:
+    """``cfg``'s values as a pytree with its field names: under jit they are arguments, not
+    constants, so one compiled explorer serves every setting. (``cfg`` is an
+    ``ExplorerConfig``, so its checks still run.)"""
+    return _Settings(*dataclasses.astuple(cfg))
+
+
+def _on_tasks(env, tasks):
+    """A shallow copy of ``env`` with the task table ``tasks``."""
+    copy = type(env).__new__(type(env))
+    copy.__dict__.update(env.__dict__, tasks=tasks)
+    return copy
+
+
+def _with_tasks(env, **fields):
+    """A shallow copy of ``env`` whose task table has ``fields`` replaced."""
+    return _on_tasks(env, env.tasks.replace(**fields))
+
+
+class _Explorers:
+    """``explorer_action``, ``lookahead_scores`` and ``lookahead_action`` on ``env`` or a
+    ``_with_tasks`` copy of it, each jitted once: the copy's task table and the settings
+    are traced arguments."""
+
+    def __init__(self, env):
+        self.env = env
+        self._heuristic = jax.jit(
+            lambda tasks, es, key, cfg: explorer_action(_on_tasks(env, tasks), es, key, cfg))
+        self._scores = jax.jit(
+            lambda tasks, es, cfg: lookahead_scores(_on_tasks(env, tasks), es, cfg))
+        self._lookahead = jax.jit(
+            lambda tasks, es, key, cfg: lookahead_action(_on_tasks(env, tasks), es, key, cfg))
+
+    def _tasks(self, env):
+        # Only the task table may differ: the rest is the compiled programs' own env.
+        assert all(v is self.env.__dict__[k] for k, v in env.__dict__.items() if k != "tasks")
+        return env.tasks
+
+    def heuristic(self, env, es, key, cfg):
+        return int(self._heuristic(self._tasks(env), es, key, _traced(cfg)))
+
+    def scores(self, env, es, cfg):
+        return self._scores(self._tasks(env), es, _traced(cfg))
+
+    def lookahead(self, env, es, key, cfg):
+        return int(self._lookahead(self._tasks(env), es, key, _traced(cfg)))
+
+
+@pytest.fixture(scope="module")
+def look(env):
+    return _Explorers(env)
+
+
+def test_explorer_inserts_when_aligned_and_bends_otherwise(env, first_state, look):
     es = first_state.pipeline_state
     quiet = ExplorerConfig(noise=0.0)
-    act = int(explorer_action(env, es, jax.random.PRNGKey(0), quiet))
+    act = look.heuristic(env, es, jax.random.PRNGKey(0), quiet)
     assert act == 0  # straight down the trachea: insert the sheath
     # Pretend the path turns sharply: the explorer bends the sheath instead.
     t = env.tasks
     bent = t.lines.at[:, 0, 1:].set(t.lines[:, 0, :1] + jnp.array([0.03, 0.0, -0.005]))
     env2 = _with_tasks(env, lines=bent)
-    act = int(explorer_action(env2, es, jax.random.PRNGKey(0), quiet))
+    act = look.heuristic(env2, es, jax.random.PRNGKey(0), quiet)
     assert act in range(2, 6)
     with pytest.raises(ValueError, match="noise"):
         ExplorerConfig(noise=2.0)
 
 
-def test_explorer_retracts_the_tube_that_bears_the_force(env, first_state):
+def test_explorer_retracts_the_tube_that_bears_the_force(env, first_state, look):
     es = first_state.pipeline_state
     quiet = ExplorerConfig(noise=0.0)
     n_sheath = env.model.n_sheath
     force = jnp.zeros_like(es.robot.contact_force)
     on_sheath = es.replace(robot=es.robot.replace(contact_force=force.at[n_sheath].set(2.0)))
-    assert int(explorer_action(env, on_sheath, jax.random.PRNGKey(0), quiet)) == 1
+    assert look.heuristic(env, on_sheath, jax.random.PRNGKey(0), quiet) == 1
     on_endo = es.replace(robot=es.robot.replace(contact_force=force.at[-1].set(2.0)))
-    assert int(explorer_action(env, on_endo, jax.random.PRNGKey(0), quiet)) == 7
+    assert look.heuristic(env, on_endo, jax.random.PRNGKey(0), quiet) == 7
     # Held back by the wall below the retract threshold, the sheath hands over.
     held = es.replace(robot=es.robot.replace(contact_force=force.at[n_sheath].set(1.0)))
-    assert int(explorer_action(env, held, jax.random.PRNGKey(0), quiet)) == 6
+    assert look.heuristic(env, held, jax.random.PRNGKey(0), quiet) == 6
 
 
 def _sideways(lines):
@@ -80,27 +150,19 @@ def _sideways(lines):
     return lines[:, :1, :1] + along * jnp.array([1.0, 0.0, 0.0])
 
 
-def _with_tasks(env, **fields):
-    """A shallow copy of ``env`` whose task table has ``fields`` replaced."""
-    copy = type(env).__new__(type(env))
-    copy.__dict__.update(env.__dict__, tasks=env.tasks.replace(**fields))
-    return copy
-
-
-def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env, first_state):
+def test_lookahead_inserts_down_the_trachea_and_bends_into_a_turn(env, first_state, look):
     es = first_state.pipeline_state
     quiet = ExplorerConfig(noise=0.0, temperature=0.0)
-    act = jax.jit(lambda e, k: lookahead_action(env, e, k, quiet))
-    assert int(act(es, jax.random.PRNGKey(0))) == 0  # insert the sheath
+    assert look.lookahead(env, es, jax.random.PRNGKey(0), quiet) == 0  # insert the sheath
     # A path that runs sideways from the entry: no insertion makes progress
     # along it, and a bend of the sheath towards +x lowers the misalignment.
     env2 = _with_tasks(env, lines=_sideways(env.tasks.lines))
-    assert int(lookahead_action(env2, es, jax.random.PRNGKey(0), quiet)) == BENDX_POS
+    assert look.lookahead(env2, es, jax.random.PRNGKey(0), quiet) == BENDX_POS
     with pytest.raises(ValueError, match="temperature"):
         ExplorerConfig(temperature=-1.0)
 
 
-def test_lookahead_weighs_the_simulated_contact_force(env, first_state):
+def test_lookahead_weighs_the_simulated_contact_force(env, first_state, look):
     # Push the sheath straight down until the wall holds it, then let the
     # force term dominate: the pick is the candidate whose simulated outcome
     # loads the wall least, and it unloads the wall.
@@ -114,7 +176,7 @@ def test_lookahead_weighs_the_simulated_contact_force(env, first_state):
 
     robot = es.robot
     for _ in range(60):
-        robot = solve(robot, 0)
+        robot = solve(robot, jnp.int32(0))  # an int32 as the candidates below: one compilation
         if float(jnp.max(robot.contact_force)) > 0.3:
             break
     f_now = float(jnp.max(robot.contact_force))
@@ -122,15 +184,15 @@ def test_lookahead_weighs_the_simulated_contact_force(env, first_state):
     es = es.replace(robot=robot)
     cfg = ExplorerConfig(noise=0.0, temperature=0.0, w_align=0.0, w_off=0.0, w_stall=0.0,
                          force_soft=0.0, w_force=100.0, follow_bonus=0.0, switch_cost=0.0)
-    pick = int(lookahead_action(env, es, jax.random.PRNGKey(0), cfg))
-    candidates, _ = lookahead_scores(env, es, cfg)
+    pick = look.lookahead(env, es, jax.random.PRNGKey(0), cfg)
+    candidates, _ = look.scores(env, es, cfg)
     assert sorted(np.asarray(candidates).tolist()) == list(range(8))  # sheath's six, endo in/out
     forces = {int(a): float(jnp.max(solve(robot, a).contact_force)) for a in candidates}
     assert forces[pick] <= min(forces.values()) + 1e-3
     assert forces[pick] < f_now
 
 
-def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env, first_state):
+def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env, first_state, look):
     es = first_state.pipeline_state
     # The sideways path of the test above: bending the sheath towards +x wins,
     # unless the cap rules out any sheath bend past 0.1 rad.
@@ -138,20 +200,20 @@ def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env, first_st
     env2 = _with_tasks(env, lines=_sideways(t.lines))
     quiet = dict(noise=0.0, temperature=0.0)
     key = jax.random.PRNGKey(0)
-    assert int(lookahead_action(env2, es, key, ExplorerConfig(**quiet))) == BENDX_POS
+    assert look.lookahead(env2, es, key, ExplorerConfig(**quiet)) == BENDX_POS
     capped = ExplorerConfig(sheath_bend_max=0.1, **quiet)
-    candidates, scores = lookahead_scores(env2, es, capped)
+    candidates, scores = look.scores(env2, es, capped)
     sheath_bends = np.isin(np.asarray(candidates), [2, 3, 4, 5])
     assert np.all(np.asarray(scores)[sheath_bends] < -100.0)
-    assert int(lookahead_action(env2, es, jax.random.PRNGKey(0), capped)) not in (2, 3, 4, 5)
+    assert look.lookahead(env2, es, jax.random.PRNGKey(0), capped) not in (2, 3, 4, 5)
     # A target 9 mm ahead of the tip: an insertion (3 mm) reaches it (7 mm)
     # and gets the bonus; a bend or a retraction does not.
     tip, rot = physics.tip_pose(env.model, es.robot)
     near = t.target.at[:].set(tip + 0.009 * rot[:, 2])
     env3 = _with_tasks(env, target=near)
     plain = ExplorerConfig(goal_bonus=0.0, **quiet)
-    candidates, s0 = lookahead_scores(env3, es, plain)
-    _, s1 = lookahead_scores(env3, es, ExplorerConfig(goal_bonus=5.0, **quiet))
+    candidates, s0 = look.scores(env3, es, plain)
+    _, s1 = look.scores(env3, es, ExplorerConfig(goal_bonus=5.0, **quiet))
     gain = dict(zip(np.asarray(candidates).tolist(), np.asarray(s1 - s0).tolist(), strict=True))
     assert gain == {a: pytest.approx(5.0 if a in (0, 6) else 0.0, abs=1e-5) for a in range(8)}
     with pytest.raises(ValueError, match="sheath_bend_max"):
@@ -159,7 +221,7 @@ def test_lookahead_respects_the_sheath_bend_cap_and_takes_the_goal(env, first_st
 
 
 def test_lookahead_does_not_undo_the_last_bend_and_keeps_the_sheath_in_one_plane(
-    env, jitted, first_state
+    env, jitted, first_state, look
 ):
     es = first_state.pipeline_state
     assert int(es.last_action) == -1
@@ -170,8 +232,8 @@ def test_lookahead_does_not_undo_the_last_bend_and_keeps_the_sheath_in_one_plane
     off = dict(w_reverse=0.0, w_sheath_planar=0.0)
 
     def gain(state, **weights):
-        candidates, s0 = lookahead_scores(env, state, ExplorerConfig(**off, **quiet))
-        _, s1 = lookahead_scores(env, state, ExplorerConfig(**{**off, **weights}, **quiet))
+        candidates, s0 = look.scores(env, state, ExplorerConfig(**off, **quiet))
+        _, s1 = look.scores(env, state, ExplorerConfig(**{**off, **weights}, **quiet))
         return dict(zip(np.asarray(candidates).tolist(), np.asarray(s1 - s0).tolist(), strict=True))
 
     def expect(costs):
