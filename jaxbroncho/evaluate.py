@@ -29,6 +29,8 @@ def main(argv=None) -> None:
     ap.add_argument("--greedy-only", action="store_true", help="skip the sampled policy")
     ap.add_argument("--out", default=None, help="video of greedy trial 0 (.gif or .mp4)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    ap.add_argument("--no-progress", action="store_true",
+                    help="no progress bars (they go to stderr, the JSON to stdout)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     if args.trials < 1:
@@ -51,9 +53,9 @@ def main(argv=None) -> None:
     from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
     use_compilation_cache()
-    run = Run(cfg, Path(args.run), progress=not args.json)
+    run = Run(cfg, Path(args.run), progress=not args.no_progress)
     params, norm, env_steps = run.load_agent(step)
-    progress = not args.json
+    progress = not args.no_progress
     greedy, _, trace = evaluate(run.env, run.agent, params, norm, args.trials, True, args.seed,
                                 record=bool(args.out), progress=progress)
     out = {"run": str(args.run), "step": step, "env_steps": env_steps, "case": cfg.case,

@@ -47,6 +47,8 @@ def parse(argv=None):
                     help="stop after this many PPO updates in this process (resume later)")
     ap.add_argument("--out", default=None, help="video of evaluation trial 0 (.gif or .mp4)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    ap.add_argument("--no-progress", action="store_true",
+                    help="no progress bars (they go to stderr, the JSON to stdout)")
     return ap.parse_args(argv)
 
 
@@ -116,7 +118,7 @@ def run(args) -> dict:
     from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
     use_compilation_cache()
-    progress = not args.json
+    progress = not args.no_progress
     job = Run(cfg, logdir, progress=progress)
     out: dict = {"task": cfg.task, "case": cfg.case, "config": cfg.preset,
                  "fusion": cfg.encoder.fusion, "modality": cfg.encoder.modality}

@@ -70,7 +70,9 @@ def make_agent(cfg: TrainConfig) -> Agent:
 def init_params(agent: Agent, cfg: TrainConfig, key):
     frames = jnp.zeros((1, 3, cfg.image_size, cfg.image_size, 3), jnp.uint8)
     proprio = jnp.zeros((1, 3 * cfg.n_backbone), jnp.float32)
-    return agent.init(key, frames, proprio, method=Agent.initialise)
+    # Jitted: run eagerly, flax's initialisers compile one small program per
+    # parameter (about a minute for the small agent on a busy machine).
+    return jax.jit(lambda k: agent.init(k, frames, proprio, method=Agent.initialise))(key)
 
 
 def _all_finite(tree) -> bool:
