@@ -17,16 +17,23 @@ def _coin_policy(es, key):
 
 
 @pytest.fixture(scope="module")
-def walk_env(env, first_state):
+def walk_env(env):
     # The target counts as reached three net insertions (9 mm) down the
     # trachea, so whether a 12-action walk gets there depends on its coins.
-    es = first_state.pipeline_state
-    tip, _ = physics.tip_pose(env.model, es.robot)
-    dist = float(jnp.linalg.norm(tip - env.tasks.target[0]))
     # A fixed start, as ``env``'s: the radius is measured from its tip.
     cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=12,
-                    success_radius=dist - 8e-3, insertion_jitter=0.0, bend_jitter=0.0)
-    return BronchoEnv(cfg, airway=env.airway, robot=env.robot_config, camera=env.camera)
+                    insertion_jitter=0.0, bend_jitter=0.0)
+    fixed = BronchoEnv(cfg, airway=env.airway, robot=env.robot_config, camera=env.camera,
+                       progress=False)
+    # The start from the batched reset that run_trials compiles below (the
+    # success radius does not enter a reset: one program, from the persistent
+    # cache the second time, instead of compiling ``env``'s reset as well).
+    start = jax.jit(jax.vmap(fixed.reset))(rollout.reset_keys(3, 8)).pipeline_state
+    tips = np.asarray(jax.vmap(lambda r: physics.tip_pose(fixed.model, r)[0])(start.robot))
+    np.testing.assert_allclose(tips, np.broadcast_to(tips[0], tips.shape), atol=1e-7)
+    dist = float(np.linalg.norm(tips[0] - np.asarray(fixed.tasks.target[0])))
+    return BronchoEnv(cfg.replace(success_radius=dist - 8e-3), airway=env.airway,
+                      robot=env.robot_config, camera=env.camera, progress=False)
 
 
 def test_replanning_keeps_first_attempts_and_recovers_failed_ones(walk_env):
