@@ -1,12 +1,77 @@
-"""Shared test setup: a persistent compilation cache and a repo-local airway cache."""
+"""Shared test setup: a persistent compilation cache, a repo-local airway cache, the
+small test anatomy, and how xdist hands the files to its workers.
 
+Both caches can be pointed elsewhere (JAX_COMPILATION_CACHE_DIR, JAXBRONCHO_CACHE), e.g.
+at empty folders to time the suite as a fresh clone runs it.
+"""
+
+import fcntl
 import os
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("JAXBRONCHO_CACHE", str(ROOT / ".cache" / "jaxbroncho"))
 
 import jax  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", str(ROOT / ".cache" / "jax"))
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".cache" / "jax"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+# A small anatomy that bakes in seconds: generations 0-4 at the default fine
+# spacing (0.25 mm) with a 2 mm band.
+SMALL = dict(max_generation=4, grid_band=2e-3, cloud_points=3000)
+
+
+@pytest.fixture(scope="session")
+def small_airway():
+    """The small test anatomy (tests/airways, tests/env, tests/agents), baked once per
+    machine: the bake is under a file lock, so on a fresh clone one xdist worker bakes it
+    and the other loads it from the airway cache instead of baking it too."""
+    from jaxbroncho.airways import build_airway, get_case
+    from jaxbroncho.airways.airway import cache_dir
+
+    cache_dir().mkdir(parents=True, exist_ok=True)
+    with open(cache_dir() / "test-small.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return build_airway(get_case("default").replace(name="test-small", **SMALL),
+                            progress=False)
+
+
+# Work units for ``--dist loadgroup`` (scripts/test.sh): one per file, as with
+# loadfile, except that the files in a group below run on one worker, where they
+# share session fixtures that cost compilations (tests/env/conftest.py's ``jitted``
+# reset and step: about 2.5 minutes on a loaded core, compiled once instead of on
+# both workers at once). Units go out heaviest first (--no-loadscope-reorder keeps
+# this order), so no long file starts last while the other worker idles; the
+# order follows the suite's --durations on a fresh clone.
+GROUPS = {
+    "tests/env/test_env.py": "env-session",
+    "tests/env/test_explorer.py": "env-session",
+}
+HEAVIEST_FIRST = [
+    "env-session",
+    "tests/env/test_rollout.py",
+    "tests/agents/test_train.py",
+    "tests/env/test_wrappers.py",
+    "tests/physics/test_physics.py",
+    "tests/agents/test_ppo_learns.py",
+    "tests/physics/test_chain_solve.py",
+    "tests/render/test_render.py",
+    "tests/agents/test_agent_networks.py",
+]
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(GROUPS.get(path, path)))
+
+    def rank(item):
+        path = item.nodeid.split("::")[0]
+        unit = GROUPS.get(path, path)
+        return HEAVIEST_FIRST.index(unit) if unit in HEAVIEST_FIRST else len(HEAVIEST_FIRST)
+
+    items.sort(key=rank)  # stable: a file's own tests keep their order

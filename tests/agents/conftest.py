@@ -1,10 +1,6 @@
 import pytest
 
 from jaxbroncho.agents import preset
-from jaxbroncho.airways import build_airway, get_case
-
-# The same small airway as tests/env (cached on disk once per machine).
-SMALL = dict(max_generation=4, grid_band=2e-3, cloud_points=3000)
 
 
 @pytest.fixture(scope="session")
@@ -15,12 +11,12 @@ def tiny_cfg():
 
 
 @pytest.fixture(scope="session")
-def tiny_run(tiny_cfg, tmp_path_factory):
-    """One tiny ``Run`` for the session: its env and compiled update are shared."""
+def tiny_run(tiny_cfg, tmp_path_factory, small_airway):
+    """One tiny ``Run`` for the session on tests/conftest.py's small airway: its env and
+    compiled update are shared."""
     from jaxbroncho.agents.pipeline import Run
 
-    airway = build_airway(get_case("default").replace(name="test-small", **SMALL))
-    return Run(tiny_cfg, tmp_path_factory.mktemp("run"), progress=False, airway=airway)
+    return Run(tiny_cfg, tmp_path_factory.mktemp("run"), progress=False, airway=small_airway)
 
 
 @pytest.fixture(scope="session")

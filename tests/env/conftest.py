@@ -2,11 +2,9 @@ import jax
 import pytest
 
 from jaxbroncho import physics
-from jaxbroncho.airways import build_airway, get_case
 from jaxbroncho.env import BronchoEnv, EnvConfig
 from jaxbroncho.render import CameraConfig
 
-SMALL = dict(max_generation=4, grid_band=2e-3, cloud_points=3000)
 # A coarse robot and a tiny camera keep compilation short; the physics and the
 # renderer are tested at full size in their own suites.
 ROBOT = physics.RobotConfig(n_sheath=10, n_endo=4)
@@ -14,8 +12,8 @@ CAMERA = CameraConfig(width=16, height=16, cone_tile=4)
 
 
 @pytest.fixture(scope="session")
-def small_airway_env():
-    return build_airway(get_case("default").replace(name="test-small", **SMALL))
+def small_airway_env(small_airway):
+    return small_airway
 
 
 @pytest.fixture(scope="session")
