@@ -42,23 +42,25 @@ def small_airway():
 
 # Work units for ``--dist loadgroup`` (scripts/test.sh): one per file, as with
 # loadfile, except that the files in a group below run on one worker, where they
-# share session fixtures that cost compilations (tests/env/conftest.py's ``jitted``
-# reset and step: about 2.5 minutes on a loaded core, compiled once instead of on
-# both workers at once). Units go out heaviest first (--no-loadscope-reorder keeps
-# this order), so no long file starts last while the other worker idles; the
-# order follows the suite's --durations on a fresh clone.
+# share compiled programs (tests/env/conftest.py's ``jitted`` reset and step: about
+# 2.5 minutes on a loaded core, compiled once instead of on both workers at once;
+# the physics files' jit(step) of the tiny robot in the straight tube). Units go
+# out heaviest first (--no-loadscope-reorder keeps this order), so no long file
+# starts last while the other worker idles; keep the list in the order of a fresh
+# clone's --durations (summed per unit).
 GROUPS = {
     "tests/env/test_env.py": "env-session",
     "tests/env/test_explorer.py": "env-session",
+    "tests/physics/test_physics.py": "physics",
+    "tests/physics/test_chain_solve.py": "physics",
 }
 HEAVIEST_FIRST = [
     "env-session",
     "tests/env/test_rollout.py",
     "tests/agents/test_train.py",
     "tests/env/test_wrappers.py",
-    "tests/physics/test_physics.py",
+    "physics",
     "tests/agents/test_ppo_learns.py",
-    "tests/physics/test_chain_solve.py",
     "tests/render/test_render.py",
     "tests/agents/test_agent_networks.py",
 ]
