@@ -111,7 +111,8 @@ class Logger:
 
 
 def plot_curves(csv_path: Path, out: Path, title: str) -> None:
-    """Success rate and mean episode return of the training episodes against env steps."""
+    """Success rate, mean episode return and the path branch reached (its
+    generation) of the training episodes against env steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -127,12 +128,14 @@ def plot_curves(csv_path: Path, out: Path, title: str) -> None:
         return np.array([float(r[name]) if r.get(name) not in ("", None) else np.nan
                          for r in rows])
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
     axes[0].plot(x, col("train/success_rate"), ".-")
     axes[0].set_ylabel("success rate (training episodes)")
     axes[0].set_ylim(-0.02, 1.02)
     axes[1].plot(x, col("train/return"), ".-")
     axes[1].set_ylabel("mean episode return")
+    axes[2].plot(x, col("train/branch_reached"), ".-")  # nan in runs logged before it
+    axes[2].set_ylabel("path branch reached at the end")
     for ax in axes:
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
@@ -273,7 +276,8 @@ class Run:
         stop = total if max_updates is None else min(total, start + max_updates)
         bar = tqdm(total=total, initial=start, desc="stage III PPO", disable=not self.progress,
                    unit="update")
-        window = {"episodes": 0.0, "success": 0.0, "return_sum": 0.0, "length_sum": 0.0}
+        window = {"episodes": 0.0, "success": 0.0, "return_sum": 0.0, "length_sum": 0.0,
+                  "generation_sum": 0.0}
         t0 = time.perf_counter()
         for u in range(start, stop):
             ts, m = update(ts)
@@ -284,7 +288,8 @@ class Run:
             n = window["episodes"]
             if n:
                 bar.set_postfix(sr=f"{window['success'] / n:.2f}",
-                                ret=f"{window['return_sum'] / n:.1f}", eps=int(n))
+                                ret=f"{window['return_sum'] / n:.1f}",
+                                branch=f"{window['generation_sum'] / n:.1f}", eps=int(n))
             if (u + 1) % self.cfg.log_every == 0 or u + 1 == stop:
                 if not _all_finite(ts.params):
                     raise FloatingPointError(
@@ -296,6 +301,7 @@ class Run:
                        "train/success_rate": window["success"] / n if n else None,
                        "train/return": window["return_sum"] / n if n else None,
                        "train/episode_length": window["length_sum"] / n if n else None,
+                       "train/branch_reached": window["generation_sum"] / n if n else None,
                        "rollout/reward": float(m["rollout/reward"]),
                        **{k: float(v) for k, v in m.items() if k.startswith("loss/")},
                        "grad_norm": float(m["grad_norm"])}

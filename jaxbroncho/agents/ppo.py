@@ -138,7 +138,8 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     Returns ``update(ts) -> (ts, metrics)`` with per-update scalars: the
     mean loss parts, ``rollout/reward`` (mean per step), and over the episodes
     that ended in this rollout ``episodes``, ``success`` (count),
-    ``return_sum`` and ``length_sum`` (so that means can be pooled).
+    ``return_sum``, ``length_sum`` and ``generation_sum`` (the path branch
+    reached; so that means can be pooled).
     """
     T, B = cfg.rollout_steps, cfg.num_envs
     n_mb = cfg.minibatches
@@ -168,6 +169,8 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
             "success": jnp.sum(done * fm["episode/success"]),
             "return_sum": jnp.sum(done * ep_ret),
             "length_sum": jnp.sum(done * fm["episode/actions"]),
+            # The deepest path branch reached (0 where an env has no such metric).
+            "generation_sum": jnp.sum(done * fm.get("episode/generation", jnp.zeros_like(done))),
             "reward": jnp.mean(nxt.reward),
         }
         ep_ret = jnp.where(done > 0, 0.0, ep_ret)

@@ -1,6 +1,7 @@
 """The pipeline in the real env (tiny config): stages, checkpoints, exact resume, evaluation,
 and the command's checks of bad input."""
 
+import csv
 import json
 
 import jax
@@ -52,6 +53,11 @@ def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
     assert cfg == tiny_run.cfg and step == 4
     rows = (tmp_path / "split" / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4 and rows[0].startswith("update,env_steps")
+    logged = list(csv.DictReader(rows))
+    ended = [r for r in logged if float(r["train/episodes"]) > 0]
+    assert ended, "no episode ended in 4 updates of 8 steps (episodes of at most 20 actions)"
+    # The mean path branch reached is a branch index of the LUL:2 path (0..2).
+    assert all(0.0 <= float(r["train/branch_reached"]) <= 2.0 for r in ended), ended
     assert (tmp_path / "split" / "learning_curve.png").stat().st_size > 0
 
 
