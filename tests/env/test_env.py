@@ -58,18 +58,6 @@ def test_step_keeps_the_state_types(env):
     assert avals(s1) == avals(s0)
 
 
-def test_brax_wrappers(env):
-    wrapped = AutoResetWrapper(EpisodeWrapper(VmapWrapper(env), episode_length=3, action_repeat=1))
-    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
-    s = reset(jax.random.split(jax.random.PRNGKey(1), 2))
-    first = np.asarray(s.pipeline_state.robot.nodes)
-    for _ in range(3):
-        s = step(s, jnp.zeros(2, jnp.int32))
-    assert np.all(np.asarray(s.done) == 1) and np.all(np.asarray(s.info["truncation"]) == 1)
-    # Auto-reset restored the first pipeline state.
-    np.testing.assert_allclose(np.asarray(s.pipeline_state.robot.nodes), first, atol=1e-7)
-
-
 def test_action_validation(env, jitted, first_state):
     _, step = jitted
     s = first_state
@@ -83,7 +71,9 @@ def test_action_validation(env, jitted, first_state):
 def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
     reset, step = jitted
     s = reset(jax.random.PRNGKey(0))
-    broken = s.replace(pipeline_state=s.pipeline_state.replace(stiffness=jnp.full(2, jnp.nan)))
+    # float32 as reset's own stiffness: a weakly typed one would compile the step again.
+    nan = jnp.full(2, jnp.nan, jnp.float32)
+    broken = s.replace(pipeline_state=s.pipeline_state.replace(stiffness=nan))
     out = step(broken, jnp.int32(0))
     assert float(out.done) == 1.0
     assert int(out.pipeline_state.reason) == EXIT_NUMERICAL
@@ -146,28 +136,37 @@ def test_gymnasium_adapter(env):
         venv.step(np.array([0, 12]))
 
 
-def test_anatomy_randomisation(small_airway_env, env):
-    """Two trees side by side: resets draw both, each episode starts at its own
-    (shifted) entry and sees its own walls, and the robot steps in either."""
+def test_brax_wrappers_over_two_anatomies(small_airway_env, env):
+    """Brax's Vmap, Episode and AutoReset wrappers over two trees side by side: resets
+    draw both, each episode starts at its own (shifted) entry and sees its own walls,
+    the robot steps in either, and episodes end (truncated) and restart. (One batched
+    reset and step, compiled once for both checks.)"""
     second = build_airway(anatomy_configs(small_airway_env.config, 2)[1])
     assert second.config.seed == small_airway_env.config.seed + 1
     both = BronchoEnv(env.config.replace(anatomies=2), airways=[small_airway_env, second],
                       robot=env.robot_config, camera=env.camera)
     assert both.shifts.shape == (2, 3) and both.shifts[1][0] > 0.1
-    s = jax.jit(jax.vmap(both.reset))(jax.random.split(jax.random.PRNGKey(3), 8))
+    wrapped = AutoResetWrapper(EpisodeWrapper(VmapWrapper(both), episode_length=3,
+                                              action_repeat=1))
+    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    s = reset(jax.random.split(jax.random.PRNGKey(3), 8))
     anatomy = np.asarray(s.metrics["episode/anatomy"]).astype(int)
     assert set(anatomy) == {0, 1}
     airways = (small_airway_env, second)
-    base = np.asarray(s.pipeline_state.robot.nodes)[:, 0]
+    first = np.asarray(s.pipeline_state.robot.nodes)
     for i, k in enumerate(anatomy):
-        np.testing.assert_allclose(base[i], np.asarray(airways[k].entry) + both.shifts[k],
+        np.testing.assert_allclose(first[i, 0], np.asarray(airways[k].entry) + both.shifts[k],
                                    atol=1e-6)
     # Backbone coordinates are relative to each episode's own entry.
     np.testing.assert_allclose(np.asarray(s.obs["proprio"])[:, :3], 0.0, atol=1e-5)
     assert np.all(np.asarray(s.obs["pixels/frames"]).max(axis=(1, 2, 3, 4)) > 0)
-    one = jax.tree.map(lambda x: x[int(np.argmax(anatomy == 1))], s)
-    out = jax.jit(both.step)(one, jnp.int32(0))  # insert the sheath 3 mm
-    tip0 = np.asarray(one.pipeline_state.robot.nodes[-1])
-    tip1 = np.asarray(out.pipeline_state.robot.nodes[-1])
-    assert np.linalg.norm(tip1 - tip0) == pytest.approx(3e-3, rel=0.1)
-    assert float(out.done) == 0.0 and float(out.pipeline_state.robot.penetration) < 1e-4
+    out = step(s, jnp.zeros(8, jnp.int32))  # insert the sheath 3 mm
+    tips = np.asarray(out.pipeline_state.robot.nodes)[:, -1]
+    np.testing.assert_allclose(np.linalg.norm(tips - first[:, -1], axis=-1), 3e-3, rtol=0.1)
+    assert np.all(np.asarray(out.done) == 0.0)
+    assert np.all(np.asarray(out.pipeline_state.robot.penetration) < 1e-4)
+    for _ in range(2):
+        out = step(out, jnp.zeros(8, jnp.int32))
+    assert np.all(np.asarray(out.done) == 1) and np.all(np.asarray(out.info["truncation"]) == 1)
+    # Auto-reset restored the first pipeline state.
+    np.testing.assert_allclose(np.asarray(out.pipeline_state.robot.nodes), first, atol=1e-7)
