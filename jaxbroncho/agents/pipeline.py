@@ -128,14 +128,17 @@ def plot_curves(csv_path: Path, out: Path, title: str) -> None:
         return np.array([float(r[name]) if r.get(name) not in ("", None) else np.nan
                          for r in rows])
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    branch = col("train/branch_reached")  # absent from runs logged before it
+    panels = 3 if np.isfinite(branch).any() else 2
+    fig, axes = plt.subplots(1, panels, figsize=(4.4 * panels, 3.4))
     axes[0].plot(x, col("train/success_rate"), ".-")
     axes[0].set_ylabel("success rate (training episodes)")
     axes[0].set_ylim(-0.02, 1.02)
     axes[1].plot(x, col("train/return"), ".-")
     axes[1].set_ylabel("mean episode return")
-    axes[2].plot(x, col("train/branch_reached"), ".-")  # nan in runs logged before it
-    axes[2].set_ylabel("path branch reached at the end")
+    if panels == 3:
+        axes[2].plot(x, branch, ".-")
+        axes[2].set_ylabel("path branch reached at the end")
     for ax in axes:
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
