@@ -53,9 +53,9 @@ def main(argv=None) -> None:
     from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
     use_compilation_cache()
-    run = Run(cfg, Path(args.run), progress=not args.no_progress)
-    params, norm, env_steps = run.load_agent(step)
     progress = not args.no_progress
+    run = Run(cfg, Path(args.run), progress=progress)
+    params, norm, env_steps = run.load_agent(step)
     greedy, _, trace = evaluate(run.env, run.agent, params, norm, args.trials, True, args.seed,
                                 record=bool(args.out), progress=progress)
     out = {"run": str(args.run), "step": step, "env_steps": env_steps, "case": cfg.case,

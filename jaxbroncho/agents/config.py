@@ -166,6 +166,11 @@ class PPOConfig:
         _check(c, "layers", self.layers, 1, 64, int)
 
     @property
+    def encoder_frozen(self) -> bool:
+        """No RL gradient reaches the encoder (``freeze_encoder`` or ``encoder_lr == 0``)."""
+        return self.freeze_encoder or self.encoder_lr == 0
+
+    @property
     def updates(self) -> int:
         """PPO updates the budget buys (at least one)."""
         return max(1, self.total_env_steps // (self.num_envs * self.rollout_steps))

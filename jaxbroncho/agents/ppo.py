@@ -56,7 +56,7 @@ class TrainState:
 
 def make_optimizer(cfg: PPOConfig, params) -> optax.GradientTransformation:
     """Global-norm clip, then Adam per group ('encoder' at ``encoder_lr`` or frozen)."""
-    enc = optax.set_to_zero() if cfg.freeze_encoder or cfg.encoder_lr == 0 else optax.adam(
+    enc = optax.set_to_zero() if cfg.encoder_frozen else optax.adam(
         cfg.encoder_lr, eps=1e-5)
     groups = optax.multi_transform(
         {"train": optax.adam(cfg.lr, eps=1e-5), "frozen": enc},
@@ -66,7 +66,7 @@ def make_optimizer(cfg: PPOConfig, params) -> optax.GradientTransformation:
 
 def policy_apply(agent: Agent, params, norm: Normaliser, obs: dict):
     """(logits (B, 12), value (B,)) of a batched observation dict."""
-    return agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]))
+    return heads_apply(agent, params, encode_apply(agent, params, norm, obs))
 
 
 def encode_apply(agent: Agent, params, norm: Normaliser, obs: dict):
@@ -146,7 +146,7 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     # A frozen encoder gives the same states in every epoch: the rollout keeps
     # them (B x state_size floats a step, not the frames) and the SGD runs
     # the actor and critic alone, with no CNN forward or backward.
-    frozen = cfg.freeze_encoder or cfg.encoder_lr == 0
+    frozen = cfg.encoder_frozen
 
     def rollout_step(carry, _):
         params, norm, es, key, ep_ret = carry
