@@ -45,18 +45,19 @@ def main(argv=None) -> None:
                           eval_trials=args.trials)
         from jaxbroncho.env import EnvConfig
 
-        EnvConfig(case=cfg.case, task=cfg.task)
+        EnvConfig(**cfg.env_settings())
     except ValueError as err:
         raise SystemExit(f"evaluate: {err}") from None
 
-    from jaxbroncho.agents.evaluation import evaluate
+    from jaxbroncho.agents.evaluation import Evaluator
     from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
     use_compilation_cache()
     progress = not args.no_progress
     run = Run(cfg, Path(args.run), progress=progress)
     params, norm, env_steps = run.load_agent(step)
-    greedy, _, trace = evaluate(run.env, run.agent, params, norm, args.trials, True, args.seed,
+    evaluate = Evaluator(run.env, run.agent)  # one compiled step for both policies
+    greedy, _, trace = evaluate(params, norm, args.trials, True, args.seed,
                                 record=bool(args.out), progress=progress)
     out = {"run": str(args.run), "step": step, "env_steps": env_steps, "case": cfg.case,
            "task": cfg.task, "eval_success_rate": greedy["success_rate"],
@@ -64,8 +65,8 @@ def main(argv=None) -> None:
            "f_mean": greedy["f_mean"], "generation_reached": greedy["generation_reached"],
            "exits": greedy["exits"], "trials": greedy["trials"]}
     if not args.greedy_only:
-        sampled, _, _ = evaluate(run.env, run.agent, params, norm, args.trials, False,
-                                 args.seed, progress=progress)
+        sampled, _, _ = evaluate(params, norm, args.trials, False, args.seed,
+                                 progress=progress)
         out["eval_success_rate_sampled"] = sampled["success_rate"]
         out["eval_sampled"] = sampled
     if args.out:

@@ -41,6 +41,11 @@ def parse(argv=None):
                     help="both, vision (w/o P) or proprio (w/o V)")
     ap.add_argument("--freeze-encoder", action="store_true",
                     help="train the actor and critic only (the transfer mode)")
+    ap.add_argument("--w-progress", type=float, default=None,
+                    help="weight of the path-progress reward, 1/m (default 100; 0 with "
+                         "--w-distance 1 is the paper's reward)")
+    ap.add_argument("--w-distance", type=float, default=None,
+                    help="weight of the paper's r_d = -|tip - g_k|, 1/m (default 0)")
     ap.add_argument("--max-actions", type=int, default=None, help="episode limit")
     ap.add_argument("--trials", type=int, default=None, help="evaluation trials (default 80)")
     ap.add_argument("--max-updates", type=int, default=None,
@@ -72,14 +77,16 @@ def build_config(args):
         top["seed"] = args.seed
     if args.max_actions is not None:
         top["max_actions"] = args.max_actions
+    if args.w_progress is not None:
+        top["w_progress"] = args.w_progress
+    if args.w_distance is not None:
+        top["w_distance"] = args.w_distance
     if args.trials is not None:
         top["eval_trials"] = args.trials
     cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, **enc),
                       ppo=dataclasses.replace(cfg.ppo, **ppo), **top)
     # The env's own checks (unknown case or task) before anything is built.
-    EnvConfig(case=cfg.case, task=cfg.task, image_size=cfg.image_size,
-              n_backbone=cfg.n_backbone, max_actions=cfg.max_actions,
-              w_distance=cfg.w_distance, w_angle=cfg.w_angle)
+    EnvConfig(**cfg.env_settings())
     return cfg
 
 
@@ -114,7 +121,7 @@ def run(args) -> dict:
             raise SystemExit(f"train: --resume: {logdir} holds a run of another config "
                              f"(saved vs asked: {diff})")
 
-    from jaxbroncho.agents.evaluation import evaluate
+    from jaxbroncho.agents.evaluation import Evaluator
     from jaxbroncho.agents.pipeline import Run, use_compilation_cache
 
     use_compilation_cache()
@@ -147,10 +154,11 @@ def run(args) -> dict:
     out["env_steps"] = env_steps
     out["checkpoint"] = str((logdir / "checkpoints").absolute())
     if stage in ("all", "3", "eval") and "stopped_at_update" not in out:
-        greedy, _, trace = evaluate(job.env, job.agent, params, norm, cfg.eval_trials, True,
-                                    cfg.seed + 1000, record=bool(args.out), progress=progress)
-        sampled, _, _ = evaluate(job.env, job.agent, params, norm, cfg.eval_trials, False,
-                                 cfg.seed + 1000, progress=progress)
+        evaluate = Evaluator(job.env, job.agent)  # one compiled step for both policies
+        greedy, _, trace = evaluate(params, norm, cfg.eval_trials, True, cfg.seed + 1000,
+                                    record=bool(args.out), progress=progress)
+        sampled, _, _ = evaluate(params, norm, cfg.eval_trials, False, cfg.seed + 1000,
+                                 progress=progress)
         out.update(eval_success_rate=greedy["success_rate"],
                    eval_success_rate_sampled=sampled["success_rate"],
                    na=greedy["mean_actions"], tl=greedy["tl"], f_max=greedy["f_max"],

@@ -184,11 +184,15 @@ class TrainConfig:
     image_size: camera resolution [px]; n_backbone: backbone points B_1..B_n.
     max_actions: episode limit [actions] (the paper: 500 in evaluation).
     eval_trials: evaluation episodes (the paper: 80).
-    w_distance, w_angle: the reward's weights (``EnvConfig``; the paper gives
-      none). Training uses w_distance = 1 / m rather than the env's 10: the
-      distance term is a penalty every step, and at 10 / m (about -0.5 a
-      step 5 cm from g_k) an early exit (-20 once) beats a 100-step
-      discounted horizon of it, so PPO learns to leave the airway.
+    w_distance, w_angle, w_progress: the reward's weights (``EnvConfig``;
+      the paper gives none). Training defaults to the progress term
+      (w_progress = 100 / m: +1 per centimetre gained along the path) and no
+      r_d. The paper's r_d = -||tip - g_k|| is a penalty every step whose
+      goal g_k jumps to the next branch's far end when the tip enters it, so
+      entering a branch costs reward and waiting above a carina is what PPO
+      learned (0% on UL5 after 235k steps, docs/agents.md); at the env's
+      10 / m it also makes an early exit (-20 once) cheaper than staying.
+      ``w_progress=0, w_distance=1`` is the paper's form.
     reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
       jitter fields at their defaults) in training and evaluation.
     log_every: updates between logged scalars and checkpoints.
@@ -201,8 +205,9 @@ class TrainConfig:
     n_backbone: int = 16
     max_actions: int = 500
     eval_trials: int = 80
-    w_distance: float = 1.0
+    w_distance: float = 0.0
     w_angle: float = 0.1
+    w_progress: float = 100.0
     seed: int = 0
     log_every: int = 5
     encoder: EncoderConfig = EncoderConfig()
@@ -227,6 +232,13 @@ class TrainConfig:
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+    def env_settings(self) -> dict:
+        """The ``EnvConfig`` fields this run sets (``EnvConfig(**settings)``)."""
+        return dict(case=self.case, task=self.task, image_size=self.image_size,
+                    n_backbone=self.n_backbone, max_actions=self.max_actions,
+                    w_distance=self.w_distance, w_angle=self.w_angle,
+                    w_progress=self.w_progress)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -267,6 +279,8 @@ def from_dict(d: dict) -> TrainConfig:
         return {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
 
     d = dict(d)
+    # Runs saved before the progress term trained on the paper's reward alone.
+    d.setdefault("w_progress", 0.0)
     return TrainConfig(
         **{k: v for k, v in d.items() if k not in ("encoder", "pretrain", "ppo")},
         encoder=EncoderConfig(**tup(d["encoder"])),

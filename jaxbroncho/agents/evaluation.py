@@ -19,13 +19,18 @@ from jaxbroncho.agents.ppo import policy_apply
 from jaxbroncho.env.rollout import reset_keys, run_episodes, summarise
 
 
-def make_step(env, agent: Agent, greedy: bool):
-    """jit: (params, norm, state (n, ...), keys (n, 2)) -> (state, action (n,)); done stay."""
+def make_step(env, agent: Agent):
+    """jit: (params, norm, state (n, ...), keys (n, 2), greedy () bool) -> (state, action (n,)).
 
-    def step(params, norm, state, keys):
+    Finished episodes stay as they ended. ``greedy`` is data, not a Python
+    switch, so that the greedy and the sampled evaluations share one compiled
+    step (each compile of the batched step is minutes on a CPU).
+    """
+
+    def step(params, norm, state, keys, greedy):
         logits, _ = policy_apply(agent, params, norm, state.obs)
         sampled = jax.vmap(jax.random.categorical)(keys, logits)
-        action = jnp.argmax(logits, axis=-1) if greedy else sampled
+        action = jnp.where(greedy, jnp.argmax(logits, axis=-1), sampled).astype(jnp.int32)
         nxt = jax.vmap(env.step)(state, action)
         done = state.done > 0
 
@@ -37,24 +42,41 @@ def make_step(env, agent: Agent, greedy: bool):
     return jax.jit(step)
 
 
+class Evaluator:
+    """The compiled reset and step of one env and agent, for any number of
+    evaluations (greedy and sampled, several checkpoints)."""
+
+    def __init__(self, env, agent: Agent):
+        self.env = env
+        self._step = make_step(env, agent)
+        self._reset = jax.jit(jax.vmap(env.reset))
+
+    def __call__(self, params, norm: Normaliser, trials: int, greedy: bool = True,
+                 seed: int = 0, record: bool = False, progress: bool = True):
+        """Run ``trials`` episodes; returns (summary dict, per-trial metrics, trace of trial 0).
+
+        The summary has ``success_rate``, ``mean_actions`` (NA), ``tl``,
+        ``f_max``, ``f_mean`` (N), ``generation_reached``, ``exits`` and ``trials``.
+        """
+        if trials < 1:
+            raise ValueError(f"trials = {trials}: evaluate at least one episode")
+        flag = jnp.asarray(bool(greedy))
+
+        def step(state, keys):
+            return self._step(params, norm, state, keys, flag)
+
+        state = self._reset(reset_keys(seed, trials))
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
+        log = np.full((trials, self.env.config.max_actions), -1, np.int32)
+        state, trace = run_episodes(self.env, step, state, key, log, record=record,
+                                    progress=progress,
+                                    desc="eval greedy" if greedy else "eval sampled")
+        metrics = {k: np.array(v) for k, v in state.metrics.items()}
+        return summarise(metrics), metrics, trace
+
+
 def evaluate(env, agent: Agent, params, norm: Normaliser, trials: int, greedy: bool = True,
              seed: int = 0, record: bool = False, progress: bool = True):
-    """Run ``trials`` episodes; returns (summary dict, per-trial metrics, trace of trial 0).
-
-    The summary has ``success_rate``, ``mean_actions`` (NA), ``tl``, ``f_max``,
-    ``f_mean`` (N), ``generation_reached``, ``exits`` and ``trials``.
-    """
-    if trials < 1:
-        raise ValueError(f"trials = {trials}: evaluate at least one episode")
-    f = make_step(env, agent, greedy)
-
-    def step(state, keys):
-        return f(params, norm, state, keys)
-
-    state = jax.jit(jax.vmap(env.reset))(reset_keys(seed, trials))
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
-    log = np.full((trials, env.config.max_actions), -1, np.int32)
-    state, trace = run_episodes(env, step, state, key, log, record=record, progress=progress,
-                                desc="eval greedy" if greedy else "eval sampled")
-    metrics = {k: np.array(v) for k, v in state.metrics.items()}
-    return summarise(metrics), metrics, trace
+    """One evaluation with a fresh ``Evaluator`` (see ``Evaluator.__call__``);
+    use an ``Evaluator`` to run several without compiling again."""
+    return Evaluator(env, agent)(params, norm, trials, greedy, seed, record, progress)

@@ -56,10 +56,7 @@ def make_env(cfg: TrainConfig, airway=None):
     """The ``BronchoEnv`` of a config (the camera at ``cfg.image_size``)."""
     from jaxbroncho.env import BronchoEnv, EnvConfig
 
-    env_cfg = EnvConfig(case=cfg.case, task=cfg.task, image_size=cfg.image_size,
-                        n_backbone=cfg.n_backbone, max_actions=cfg.max_actions,
-                        w_distance=cfg.w_distance, w_angle=cfg.w_angle)
-    return BronchoEnv(env_cfg, airway=airway)
+    return BronchoEnv(EnvConfig(**cfg.env_settings()), airway=airway)
 
 
 def make_agent(cfg: TrainConfig) -> Agent:

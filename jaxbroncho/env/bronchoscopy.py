@@ -7,7 +7,7 @@ discrete actuations; the reward Eq. 1-5. One step is a pipeline of stages:
     robot  = physics.apply_action(...)   # actuation command, clipped
     robot  = physics.solve(...)          # quasi-static equilibrium with contact
     frame  = render(...)                 # one new 64x64 frame from the tip
-    reward, exit = reward_and_exit(...)  # Eq. 1-5, exits, success
+    reward, exit = reward_and_exit(...)  # Eq. 1-5 (+ progress), exits, success
 
 All mutable state lives in ``State.pipeline_state`` (an ``EnvState``), which
 is what Brax's ``AutoResetWrapper`` restores, so the env works under Brax's
@@ -33,7 +33,7 @@ from jaxbroncho.env.config import (
     EnvConfig,
     anatomy_configs,
 )
-from jaxbroncho.env.reward import locate, reward_and_exit
+from jaxbroncho.env.reward import locate, remaining_path, reward_and_exit
 from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
 from jaxbroncho.physics.actuation import clip_actuation
 from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
@@ -223,12 +223,15 @@ class BronchoEnv(Env):
         frame, brightness = self._frame(model, robot)
 
         t = self.tasks
-        k, path_dist = locate(tip, t.lines[es.task], t.num[es.task], es.k)
+        lines, num = t.lines[es.task], t.num[es.task]
+        k, path_dist = locate(tip, lines, num, es.k)
         robot_dir = robot.nodes[-1] - robot.nodes[-3]
         branch_dir = t.ends[es.task, k] - t.starts[es.task, k]
         f_now = physics.contact_force_max(robot)
+        progress = remaining_path(tip_before, lines, num, es.k) - remaining_path(tip, lines, num, k)
         reward, reason, terms = reward_and_exit(
-            cfg, tip, robot_dir, branch_dir, t.ends[es.task, k], t.target[es.task], f_now, path_dist
+            cfg, tip, robot_dir, branch_dir, t.ends[es.task, k], t.target[es.task], f_now,
+            path_dist, progress,
         )
         steps = es.steps + 1
         numerical = robot.nonfinite
@@ -375,5 +378,5 @@ class BronchoEnv(Env):
     @staticmethod
     def _zero_terms() -> dict:
         z = jnp.zeros(())
-        return {"r_d": z, "r_a": z, "r_b": z, "r_g": z, "angle": z}
+        return {"r_d": z, "r_a": z, "r_p": z, "r_b": z, "r_g": z, "angle": z}
 

@@ -39,9 +39,16 @@ class EnvConfig:
         sampled at every reset among ``random_generations`` x ``random_lobes``).
       random_generations: inclusive generation range of random targets.
       random_lobes: lobes of random targets.
-    Reward (paper Eq. 1-5): R = w_distance * r_d + w_angle * r_a + r_b + r_g.
+    Reward (paper Eq. 1-5, and one term of ours):
+    R = w_distance * r_d + w_angle * r_a + w_progress * r_p + r_b + r_g.
       w_distance: weight of r_d = -||tip - g_k|| [1/m].
       w_angle: weight of r_a = -(exp(angle / pi) - 1) [-].
+      w_progress: weight of r_p, the step's progress along the reference
+        path: the path length still to go before the step less after it [m]
+        (``reward.remaining_path``) [1/m; 0 = the paper's reward]. Unlike
+        r_d, whose goal g_k jumps to the next branch's end when the tip
+        enters it (so that entering costs reward), it never pays for
+        waiting: it is a potential difference, summing to the path covered.
       break_penalty: r_b on an exit [-].
       goal_reward: r_g on success [-].
     Ends:
@@ -81,6 +88,7 @@ class EnvConfig:
     random_lobes: tuple[str, ...] = LOBES
     w_distance: float = 10.0
     w_angle: float = 0.1
+    w_progress: float = 0.0
     break_penalty: float = -20.0
     goal_reward: float = 10.0
     success_radius: float = 7e-3
@@ -116,6 +124,7 @@ class EnvConfig:
             )
         _range("w_distance", self.w_distance, 0.0, 1e4)
         _range("w_angle", self.w_angle, 0.0, 1e4)
+        _range("w_progress", self.w_progress, 0.0, 1e5)
         _range("break_penalty", self.break_penalty, -1e4, 0.0)
         _range("goal_reward", self.goal_reward, 0.0, 1e4)
         _range("success_radius", self.success_radius, 1e-4, 0.1)

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 
 from jaxbroncho import physics
 from jaxbroncho.env.bronchoscopy import PRIOR_GENERATION, SHEATH_ACTIONS, BronchoEnv, EnvState
-from jaxbroncho.env.reward import branch_distances, locate
+from jaxbroncho.env.reward import branch_distances, locate, project_on_path
 
 # Action offsets within a tube's six (physics.ACTION_NAMES).
 INSERT, RETRACT, BENDX_POS, BENDX_NEG, BENDY_POS, BENDY_NEG = range(6)
@@ -170,37 +170,13 @@ class ExplorerConfig:
                 raise ValueError(f"ExplorerConfig.{name} = {v!r} out of range [{lo}, {hi}]")
 
 
-def _project(lines: jax.Array, num: jax.Array, tip: jax.Array, k=None):
-    """The path as one polyline and the tip's projection on it.
-
-    Returns (pts (K P, 3) m, s (K P,) m arc length of each point, s_tip () m
-    arc length of the projection, off () m distance of the tip from it).
-    ``k`` (the current branch), if given, restricts the projection to branches
-    k and k + 1, so a path that doubles back near itself is not short-cut.
-    """
-    nk, p, _ = lines.shape
-    valid = (jnp.arange(nk) < num)[:, None]
-    pts = jnp.where(valid[..., None], lines, lines[num - 1, -1]).reshape(nk * p, 3)
-    seg = jnp.sqrt(jnp.sum(jnp.diff(pts, axis=0) ** 2, -1) + 1e-18)
-    s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
-    a, b = pts[:-1], pts[1:]
-    ab = b - a
-    t = jnp.clip(jnp.sum((tip - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
-    d2 = jnp.sum((a + t[:, None] * ab - tip) ** 2, -1)
-    if k is not None:
-        branch = jnp.arange(nk * p - 1) // p
-        d2 = jnp.where((branch >= k) & (branch <= k + 1), d2, jnp.inf)
-    j = jnp.argmin(d2)
-    return pts, s, s[j] + t[j] * seg[j], jnp.sqrt(d2[j] + 1e-18)
-
-
 def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:
     """The point ``ahead`` metres along the path past the tip's projection (3,).
 
     ``k`` (the current branch), if given, restricts the projection to branches
     k and k + 1, so a path that doubles back near itself is not short-cut.
     """
-    pts, s, s_tip, _ = _project(lines, num, tip, k)
+    pts, s, s_tip, _ = project_on_path(lines, num, tip, k)
     s_aim = jnp.minimum(s_tip + ahead, s[-1])
     return jnp.stack([jnp.interp(s_aim, s, pts[:, i]) for i in range(3)])
 
@@ -346,7 +322,7 @@ def _outcomes(env: BronchoEnv, es: EnvState, candidates: jax.Array, cfg: Explore
     lines, num, radius = t.lines[es.task], t.num[es.task], t.radius[es.task]
     endo = _endoscope_leads(env, es, cfg)
     tip0, _ = physics.tip_pose(model, es.robot)
-    _, _, s0, _ = _project(lines, num, tip0, es.k)
+    _, _, s0, _ = project_on_path(lines, num, tip0, es.k)
     r_tube = jnp.where(endo, model.r_endo, model.r_sheath)
 
     def one(action):
@@ -354,7 +330,7 @@ def _outcomes(env: BronchoEnv, es: EnvState, candidates: jax.Array, cfg: Explore
         robot = physics.solve(model, env.contact, commanded, *env.insertion(es.task))
         tip, _ = physics.tip_pose(model, robot)
         k, _ = locate(tip, lines, num, es.k)
-        _, _, s1, off = _project(lines, num, tip, es.k)
+        _, _, s1, off = project_on_path(lines, num, tip, es.k)
         clearance = jnp.maximum(radius[k] - r_tube, 1e-4)
         return {
             "progress": (s1 - s0) / model.step_translation,

@@ -59,6 +59,49 @@ def locate(tip: jax.Array, lines: jax.Array, num: jax.Array, k_prev: jax.Array):
     return k.astype(jnp.int32), jnp.min(d)
 
 
+def project_on_path(lines: jax.Array, num: jax.Array, tip: jax.Array, k=None):
+    """The path as one polyline and the tip's projection on it.
+
+    Args:
+      lines: (K, P, 3) float, m: the path's branch centerlines (padded).
+      num: () int: valid branches.
+      tip: (3,) float, m.
+      k: () int or None: the current branch; if given, the projection is
+        restricted to branches k and k + 1, so a path that doubles back near
+        itself is not short-cut.
+    Returns:
+      pts: (K P, 3) m, the polyline (padding at the path's end point);
+      s: (K P,) m, arc length of each point; s_tip: () m, arc length of the
+      projection; off: () m, distance of the tip from it.
+    """
+    nk, p, _ = lines.shape
+    valid = (jnp.arange(nk) < num)[:, None]
+    pts = jnp.where(valid[..., None], lines, lines[num - 1, -1]).reshape(nk * p, 3)
+    seg = jnp.sqrt(jnp.sum(jnp.diff(pts, axis=0) ** 2, -1) + 1e-18)
+    s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
+    a, b = pts[:-1], pts[1:]
+    ab = b - a
+    t = jnp.clip(jnp.sum((tip - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
+    d2 = jnp.sum((a + t[:, None] * ab - tip) ** 2, -1)
+    if k is not None:
+        branch = jnp.arange(nk * p - 1) // p
+        d2 = jnp.where((branch >= k) & (branch <= k + 1), d2, jnp.inf)
+    j = jnp.argmin(d2)
+    return pts, s, s[j] + t[j] * seg[j], jnp.sqrt(d2[j] + 1e-18)
+
+
+def remaining_path(tip: jax.Array, lines: jax.Array, num: jax.Array, k: jax.Array) -> jax.Array:
+    """() float, m: the path length still to go, from the tip's projection
+    (``project_on_path`` on branches k and k + 1) to the path's end.
+
+    It falls by the distance the tip moves along the path, not across it,
+    and is continuous where ``k`` advances (a branch starts where the one
+    before it ends). ``tip`` (3,) m; ``lines`` (K, P, 3) m; ``num``, ``k`` () int.
+    """
+    _, s, s_tip, _ = project_on_path(lines, num, tip, k)
+    return s[-1] - s_tip
+
+
 def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:
     """Angle between two vectors, rad, safe at zero length."""
     nu = jnp.sqrt(jnp.sum(u * u) + 1e-18)
@@ -70,17 +113,21 @@ def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def reward_and_exit(
-    cfg: EnvConfig, tip, robot_dir, branch_dir, goal_k, target, force_max, path_dist
+    cfg: EnvConfig, tip, robot_dir, branch_dir, goal_k, target, force_max, path_dist, progress
 ):
-    """The paper's reward (Eq. 1-5) and the exit reason of one step.
+    """The paper's reward (Eq. 1-5), the optional progress term, and the exit
+    reason of one step.
 
     Args:
       tip: (3,) m; robot_dir: (3,) third-to-first backbone point at the tip;
       branch_dir: (3,) start-to-end of the current branch; goal_k: (3,) m, g_k;
-      target: (3,) m; force_max: () N; path_dist: () m.
+      target: (3,) m; force_max: () N; path_dist: () m;
+      progress: () m: how much shorter the path still to go became this step
+        (``remaining_path`` before less after; negative when backing out).
     Returns:
-      reward: () float; reason: () int32 (EXIT_NONE, EXIT_SUCCESS or an exit);
-      terms: dict of r_d, r_a, r_b, r_g and the angle (rad).
+      reward: () float, R = w_distance r_d + w_angle r_a + w_progress r_p +
+        r_b + r_g; reason: () int32 (EXIT_NONE, EXIT_SUCCESS or an exit);
+      terms: dict of r_d, r_a, r_p (= progress), r_b, r_g and the angle (rad).
     """
     angle = angle_between(robot_dir, branch_dir)
     r_d = -jnp.sqrt(jnp.sum((tip - goal_k) ** 2) + 1e-18)
@@ -104,9 +151,10 @@ def reward_and_exit(
     # state's types stay those of reset and a jitted step does not recompile.
     r_b = jnp.where(broke, cfg.break_penalty, 0.0).astype(r_d.dtype)
     r_g = jnp.where(success, cfg.goal_reward, 0.0).astype(r_d.dtype)
-    reward = cfg.w_distance * r_d + cfg.w_angle * r_a + r_b + r_g
+    r_p = jnp.asarray(progress, r_d.dtype)
+    reward = cfg.w_distance * r_d + cfg.w_angle * r_a + cfg.w_progress * r_p + r_b + r_g
     return (
         reward,
         reason.astype(jnp.int32),
-        {"r_d": r_d, "r_a": r_a, "r_b": r_b, "r_g": r_g, "angle": angle},
+        {"r_d": r_d, "r_a": r_a, "r_p": r_p, "r_b": r_b, "r_g": r_g, "angle": angle},
     )

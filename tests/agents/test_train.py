@@ -10,7 +10,7 @@ import pytest
 
 from jaxbroncho import train
 from jaxbroncho.agents import checkpoint as ckpt
-from jaxbroncho.agents.evaluation import evaluate
+from jaxbroncho.agents.evaluation import Evaluator
 
 
 def test_pretraining_lowers_the_losses(pretrained, tiny_run):
@@ -63,11 +63,15 @@ def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
 
 def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run):
     params, norm, _ = pretrained
-    s1, m1, _ = evaluate(tiny_run.env, tiny_run.agent, params, norm, 3, greedy=True,
-                         progress=False)
-    s2, _, _ = evaluate(tiny_run.env, tiny_run.agent, params, norm, 3, greedy=True,
-                        progress=False)
+    evaluate = Evaluator(tiny_run.env, tiny_run.agent)
+    s1, m1, _ = evaluate(params, norm, 3, greedy=True, progress=False)
+    s2, _, _ = evaluate(params, norm, 3, greedy=True, progress=False)
     assert s1 == s2, "greedy evaluation is deterministic"
+    s3, m3, _ = evaluate(params, norm, 3, greedy=False, progress=False)
+    assert s3["trials"] == 3 and sum(s3["exits"].values()) == 3
+    # Greedy and sampled share one compiled step (each compile is minutes at
+    # the small size).
+    assert evaluate._step._cache_size() == 1
     assert s1["trials"] == 3 and 0.0 <= s1["success_rate"] <= 1.0
     assert {"mean_actions", "tl", "f_max", "f_mean", "exits"} <= set(s1)
     assert np.all(m1["episode/actions"] <= tiny_run.cfg.max_actions)

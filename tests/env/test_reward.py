@@ -15,7 +15,7 @@ from jaxbroncho.env.config import (
     EXIT_SUCCESS,
     EnvConfig,
 )
-from jaxbroncho.env.reward import angle_between, locate, reward_and_exit
+from jaxbroncho.env.reward import angle_between, locate, remaining_path, reward_and_exit
 
 CFG = EnvConfig(w_distance=10.0, w_angle=0.5)
 
@@ -28,6 +28,7 @@ def call(
     target=(0, 0, -0.2),
     force=0.0,
     dist=0.0,
+    progress=0.0,
     cfg=CFG,
 ):
     f = lambda *a: jnp.asarray(a[0], jnp.float32)  # noqa: E731
@@ -40,6 +41,7 @@ def call(
         f(target),
         jnp.float32(force),
         jnp.float32(dist),
+        jnp.float32(progress),
     )
 
 
@@ -66,6 +68,16 @@ def test_exits_and_success(kw, reason, bonus):
     assert int(got) == reason
     base = 10 * float(t["r_d"]) + 0.5 * float(t["r_a"])
     assert float(r) == pytest.approx(base + bonus, rel=1e-5)
+
+
+def test_progress_term_is_weighted_and_reported():
+    cfg = CFG.replace(w_progress=100.0)
+    r0, _, t0 = call(cfg=cfg)
+    r1, _, t1 = call(cfg=cfg, progress=0.003)  # 3 mm closer along the path
+    assert float(t1["r_p"]) == pytest.approx(0.003, rel=1e-5)
+    assert float(r1) - float(r0) == pytest.approx(0.3, rel=1e-4)
+    # The paper's reward (w_progress = 0, the env's default) ignores it.
+    assert float(call(progress=0.003)[0]) == pytest.approx(float(call()[0]), rel=1e-6)
 
 
 def test_angle_between_is_safe():
@@ -114,3 +126,41 @@ def test_locate_follows_a_path_that_doubles_back():
     assert int(k) == 0
     k, _ = locate(jnp.array([0.004, 0, -0.052]), lines, jnp.int32(3), k)
     assert int(k) == 1
+
+
+def _three_branch_path():
+    # 50 mm down -z, 30 mm along x, 30 mm down -z; one padding row.
+    return jnp.array(
+        [
+            [[0, 0, 0], [0, 0, -0.025], [0, 0, -0.05]],
+            [[0, 0, -0.05], [0.015, 0, -0.05], [0.03, 0, -0.05]],
+            [[0.03, 0, -0.05], [0.03, 0, -0.065], [0.03, 0, -0.08]],
+            [[0.03, 0, -0.08], [0.03, 0, -0.08], [0.03, 0, -0.08]],
+        ],
+        jnp.float32,
+    )
+
+
+def test_remaining_path_against_hand_lengths():
+    lines, num = _three_branch_path(), jnp.int32(3)
+    rem = lambda p, k: float(remaining_path(jnp.array(p), lines, num, jnp.int32(k)))  # noqa: E731
+    # 1 mm off the first branch, 20 mm down it: 30 + 30 + 30 mm to go.
+    assert rem([0.001, 0, -0.02], 0) == pytest.approx(0.09, abs=1e-6)
+    # At the first junction, counted on either branch: 60 mm.
+    assert rem([0, 0, -0.05], 0) == pytest.approx(0.06, abs=1e-6)
+    assert rem([0, 0, -0.05], 1) == pytest.approx(0.06, abs=1e-6)
+    # Half-way down the last branch; past its end (clamped): 0.
+    assert rem([0.03, 0, -0.065], 2) == pytest.approx(0.015, abs=1e-6)
+    assert rem([0.03, 0, -0.09], 2) == pytest.approx(0.0, abs=1e-6)
+    # Moving 3 mm along the path is 3 mm of progress, sideways none.
+    a, b = rem([0.01, 0, -0.05], 1), rem([0.013, 0, -0.05], 1)
+    assert a - b == pytest.approx(0.003, abs=1e-6)
+    assert rem([0.01, 0.002, -0.05], 1) == pytest.approx(a, abs=1e-6)
+
+
+def test_remaining_path_gradient_is_the_path_direction():
+    lines = _three_branch_path()
+    g = jax.grad(lambda p: remaining_path(p, lines, jnp.int32(3), jnp.int32(1)))(
+        jnp.array([0.01, 0.001, -0.05])
+    )
+    np.testing.assert_allclose(np.asarray(g), [-1.0, 0.0, 0.0], atol=1e-4)
