@@ -16,10 +16,9 @@ CENTRAL, RUL, RML, RLL, LUL, LLL = range(6)
 LOBE_NAMES = ("central", "RUL", "RML", "RLL", "LUL", "LLL")
 LOBES = LOBE_NAMES[1:]
 
-# Weibel symmetric model: lumen diameter and branch length by generation, metres.
-# Lengths of generations 7-8 are not tabulated; 3 x diameter is the rule of thumb.
+# Weibel symmetric model: lumen diameter by generation, metres (the generator's
+# branch lengths are templates and a space-filling rule, see generator.py).
 WEIBEL_DIAMETER = (18.0e-3, 12.2e-3, 8.3e-3, 5.6e-3, 4.5e-3, 3.5e-3, 2.8e-3, 2.3e-3, 1.86e-3)
-WEIBEL_LENGTH = (120.0e-3, 47.6e-3, 19.0e-3, 7.6e-3, 12.7e-3, 10.7e-3, 9.0e-3, 6.9e-3, 5.6e-3)
 # Horsfield asymmetric model: branching angle (daughter to parent), degrees.
 HORSFIELD_ANGLE_DEG = (0.0, 36.0, 35.0, 28.0, 35.0, 39.0, 34.0)
 

@@ -119,7 +119,8 @@ def reward_and_exit(
     reason of one step.
 
     Args:
-      tip: (3,) m; robot_dir: (3,) third-to-first backbone point at the tip;
+      tip: (3,) m; robot_dir: (3,) the robot's orientation, from the third-last
+        node to the last (the tip; the paper's "third to the first backbone");
       branch_dir: (3,) start-to-end of the current branch; goal_k: (3,) m, g_k;
       target: (3,) m; force_max: () N; path_dist: () m;
       progress: () m: how much shorter the path still to go became this step

@@ -210,10 +210,12 @@ class RobotModel:
     tol: jax.Array
     rtol: jax.Array
     max_rotation: jax.Array
-    n_sheath: int = struct.field(pytree_node=False, default=20)
-    n_endo: int = struct.field(pytree_node=False, default=6)
-    max_iters: int = struct.field(pytree_node=False, default=24)
-    trial_iters: int = struct.field(pytree_node=False, default=6)
+    # No defaults: ``make_model`` sets them from the ``RobotConfig``, the one
+    # place that owns them.
+    n_sheath: int = struct.field(pytree_node=False)
+    n_endo: int = struct.field(pytree_node=False)
+    max_iters: int = struct.field(pytree_node=False)
+    trial_iters: int = struct.field(pytree_node=False)
 
     @property
     def n_elements(self) -> int:

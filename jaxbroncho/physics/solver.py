@@ -46,7 +46,7 @@ from jaxbroncho.physics.newton import (
     select,
 )
 from jaxbroncho.physics.state import RobotState
-from jaxbroncho.physics.wall import contact_forces
+from jaxbroncho.physics.wall import ContactField, contact_forces
 
 _FRACTIONS = (1.0, 0.5, 0.25, 0.0)  # stall search: tried parts of an actuation change
 _EARLY_OVER = 4.0  # stall search: reject a trial whose iterate exceeds this x the limit
@@ -369,7 +369,7 @@ def equilibrium(model: RobotModel, grid, lay: rod.Layout, theta: jax.Array,
     return root, prob
 
 
-def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
+def solve(model: RobotModel, grid: SDFGrid | ContactField, state: RobotState, entry: jax.Array,
           entry_dir: jax.Array, tip_force: jax.Array | None = None) -> RobotState:
     """Stage: quasi-static equilibrium for ``state.actuation``, warm started.
 
@@ -379,7 +379,9 @@ def solve(model: RobotModel, grid: SDFGrid, state: RobotState, entry: jax.Array,
 
     Args:
       model: robot model.
-      grid: airway SDF (``airway.grid``; ``free_space_grid()`` for no walls).
+      grid: the walls: the airway SDF (``airway.grid``; ``free_space_grid()``
+        for no walls) or its ``contact_field`` (the same walls, looked up
+        faster; what the env uses).
       state: state whose ``actuation`` was just commanded.
       entry: (3,) float, m, world: insertion point (the clamp).
       entry_dir: (3,) float, world: insertion direction (unit).

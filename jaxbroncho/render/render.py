@@ -119,8 +119,8 @@ def render(
 
     Args:
       cfg: camera (static).
-      field: ``SDFGrid`` or a render field; ``pack_grid(grid)`` is the fast
-        one.
+      field: ``SDFGrid`` or a ``RenderGrid``; ``render_grid_from_sdf(grid)``
+        is the fast one.
       position: (3,) float, metres, world frame: the camera (robot tip).
       rotation: (3, 3) float, camera-to-world; columns are the image's right,
         the image's down and the viewing direction (see ``camera``).
