@@ -10,20 +10,16 @@ is only the settings ``train`` passes to ``EnvConfig``.
 from __future__ import annotations
 
 import dataclasses
-import math
+
+from jaxbroncho.checks import check_number
 
 FUSIONS = ("cross_attention", "concat", "sum")
 MODALITIES = ("both", "vision", "proprio")  # "vision": w/o P; "proprio": w/o V
 PRESETS = ("small", "paper", "tiny")
 
 
-def _check(cls: str, name: str, value, lo, hi, kind=(int, float)):
-    if isinstance(value, bool) or not isinstance(value, kind) or (
-        isinstance(value, float) and math.isnan(value)
-    ):
-        raise ValueError(f"{cls}.{name} must be a {kind}, got {value!r}")
-    if not lo <= value <= hi:
-        raise ValueError(f"{cls}.{name} = {value!r} is out of range [{lo}, {hi}]")
+def _check(cls: str, name: str, value, lo, hi, kind=float):
+    check_number(cls, name, value, lo, hi, integer=kind is int)
 
 
 @dataclasses.dataclass(frozen=True)

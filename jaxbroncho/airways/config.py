@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from jaxbroncho.checks import check_number
+
 # Lobe labels. CENTRAL covers trachea, main bronchi and bronchus intermedius.
 CENTRAL, RUL, RML, RLL, LUL, LLL = range(6)
 LOBE_NAMES = ("central", "RUL", "RML", "RLL", "LUL", "LLL")
@@ -39,12 +41,7 @@ def horsfield_angle(gen: int) -> float:
 
 
 def _check(name: str, value, lo, hi, kind=float):
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise ValueError(f"AirwayConfig.{name} must be a number, got {value!r}")
-    if kind is int and int(value) != value:
-        raise ValueError(f"AirwayConfig.{name} must be an integer, got {value!r}")
-    if not (lo <= value <= hi) or (isinstance(value, float) and math.isnan(value)):
-        raise ValueError(f"AirwayConfig.{name} = {value!r} is out of range [{lo}, {hi}]")
+    check_number("AirwayConfig", name, value, lo, hi, integer=kind is int)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,6 +11,7 @@ import math
 
 from jaxbroncho.airways.config import CASES, LOBES, MAX_SUPPORTED_GENERATION, AirwayConfig
 from jaxbroncho.airways.tasks import task_spec
+from jaxbroncho.checks import check_number
 
 RANDOM = "random"
 # Each default-size anatomy adds ~3.7 GB of memory (its SDF grid, the physics'
@@ -22,11 +23,8 @@ EXIT_NONE, EXIT_SUCCESS, EXIT_FORCE, EXIT_ANGLE, EXIT_DISTANCE, EXIT_TIME, EXIT_
 EXIT_NAMES = ("running", "success", "force", "angle", "distance", "max_actions", "numerical")
 
 
-def _range(name, value, lo, hi):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-        raise ValueError(f"EnvConfig.{name} must be a number, got {value!r}")
-    if not lo <= value <= hi:
-        raise ValueError(f"EnvConfig.{name} = {value!r} is out of range [{lo}, {hi}]")
+def _range(name, value, lo, hi, **kw):
+    check_number("EnvConfig", name, value, lo, hi, **kw)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,33 +126,19 @@ class EnvConfig:
         _range("break_penalty", self.break_penalty, -1e4, 0.0)
         _range("goal_reward", self.goal_reward, 0.0, 1e4)
         _range("success_radius", self.success_radius, 1e-4, 0.1)
-        if not isinstance(self.max_actions, int) or not 1 <= self.max_actions <= 100_000:
-            raise ValueError(
-                f"EnvConfig.max_actions = {self.max_actions!r} must be an int in [1, 100000]"
-            )
+        _range("max_actions", self.max_actions, 1, 100_000, integer=True)
         _range("force_exit", self.force_exit, 1e-3, 1e3)
         _range("angle_exit", self.angle_exit, 0.1, math.pi)
         _range("path_exit", self.path_exit, 1e-3, 0.2)
-        if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
-            raise ValueError(
-                f"EnvConfig.image_size = {self.image_size!r} must be an int in [8, 1024]"
-            )
+        _range("image_size", self.image_size, 8, 1024, integer=True)
         _range("fov_deg", self.fov_deg, 20.0, 170.0)
-        if not isinstance(self.n_backbone, int) or not 3 <= self.n_backbone <= 256:
-            raise ValueError(
-                f"EnvConfig.n_backbone = {self.n_backbone!r} must be an int in [3, 256]"
-            )
+        _range("n_backbone", self.n_backbone, 3, 256, integer=True)
         _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
         _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
         # 10 mm: the default robot's insertion_init (20 mm) less insertion_min.
         _range("insertion_jitter", self.insertion_jitter, 0.0, 1e-2)
         _range("bend_jitter", self.bend_jitter, 0.0, 0.5)
-        if isinstance(self.anatomies, bool) or not isinstance(self.anatomies, int) or not (
-            1 <= self.anatomies <= MAX_ANATOMIES
-        ):
-            raise ValueError(
-                f"EnvConfig.anatomies = {self.anatomies!r} must be an int in [1, {MAX_ANATOMIES}]"
-            )
+        _range("anatomies", self.anatomies, 1, MAX_ANATOMIES, integer=True)
 
     def replace(self, **changes) -> EnvConfig:
         return dataclasses.replace(self, **changes)

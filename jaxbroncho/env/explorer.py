@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxbroncho import physics
+from jaxbroncho.checks import check_number
 from jaxbroncho.env.bronchoscopy import PRIOR_GENERATION, SHEATH_ACTIONS, BronchoEnv, EnvState
 from jaxbroncho.env.reward import branch_distances, locate, project_on_path
 
@@ -165,9 +166,7 @@ class ExplorerConfig:
             ("w_sheath_planar", 0.0, 1e3),
             ("w_reverse", 0.0, 1e3),
         ):
-            v = getattr(self, name)
-            if not lo <= v <= hi:
-                raise ValueError(f"ExplorerConfig.{name} = {v!r} out of range [{lo}, {hi}]")
+            check_number("ExplorerConfig", name, getattr(self, name), lo, hi)
 
 
 def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:

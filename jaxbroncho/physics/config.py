@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxbroncho.checks import check_number
+
 # Index order of the paper's 12 discrete actions (one per step).
 ACTION_NAMES = (
     "sheath_insert",  # 0: sheath insertion +step
@@ -32,11 +34,8 @@ ACTION_NAMES = (
 NUM_ACTIONS = len(ACTION_NAMES)
 
 
-def _check(name: str, value: float, lo: float, hi: float, lo_open: bool = True) -> None:
-    ok = (value > lo if lo_open else value >= lo) and value <= hi and math.isfinite(value)
-    if not ok:
-        bracket = "(" if lo_open else "["
-        raise ValueError(f"RobotConfig.{name}={value!r} must lie in {bracket}{lo}, {hi}]")
+def _check(name: str, value, lo, hi, lo_open: bool = True, integer: bool = False) -> None:
+    check_number("RobotConfig", name, value, lo, hi, lo_open=lo_open, integer=integer)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,20 +151,11 @@ class RobotConfig:
         _check("step_translation", self.step_translation, 0.0, 0.05)
         _check("step_bend", self.step_bend, 0.0, math.pi)
         for name in ("n_sheath", "n_endo"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or not 1 <= v <= 512:
-                raise ValueError(f"RobotConfig.{name}={v!r} must be an int in [1, 512]")
+            _check(name, getattr(self, name), 1, 512, lo_open=False, integer=True)
         _check("contact_stiffness", self.contact_stiffness, 0.0, 1e8, lo_open=False)
-        if not isinstance(self.max_iters, int) or not 1 <= self.max_iters <= 1000:
-            raise ValueError(
-                f"RobotConfig.max_iters={self.max_iters!r} must be an int in [1, 1000]"
-            )
+        _check("max_iters", self.max_iters, 1, 1000, lo_open=False, integer=True)
         _check("force_limit", self.force_limit, 0.0, 1e4)
-        if not isinstance(self.trial_iters, int) or not 1 <= self.trial_iters <= self.max_iters:
-            raise ValueError(
-                f"RobotConfig.trial_iters={self.trial_iters!r} must be an int in "
-                f"[1, max_iters={self.max_iters}]"
-            )
+        _check("trial_iters", self.trial_iters, 1, self.max_iters, lo_open=False, integer=True)
         _check("tol", self.tol, 0.0, 1.0)
         _check("rtol", self.rtol, 0.0, 1.0, lo_open=False)
         _check("max_rotation", self.max_rotation, 0.0, math.pi)

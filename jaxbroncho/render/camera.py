@@ -25,6 +25,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jaxbroncho.checks import check_number
+
 
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
@@ -70,36 +72,23 @@ class CameraConfig:
     cone_steps: int = 12
 
     def __post_init__(self):
+        c = "CameraConfig"
         for name in ("width", "height"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or not 1 <= v <= 4096:
-                raise ValueError(f"CameraConfig.{name} must be an int in [1, 4096], got {v!r}")
-        if not 0.0 < self.fov_deg < 170.0:
+            check_number(c, name, getattr(self, name), 1, 4096, integer=True)
+        check_number(c, "fov_deg", self.fov_deg, 0.0, 170.0, lo_open=True, hi_open=True)
+        check_number(c, "far", self.far, 0.0, 1.0, lo_open=True)
+        check_number(c, "near", self.near, 0.0, self.far, hi_open=True)
+        check_number(c, "steps", self.steps, 1, 1024, integer=True)
+        check_number(c, "relax", self.relax, 1.0, 2.0, hi_open=True)
+        check_number(c, "cone_tile", self.cone_tile, 1, min(self.width, self.height),
+                     integer=True)
+        if self.width % self.cone_tile or self.height % self.cone_tile:
             raise ValueError(
-                f"CameraConfig.fov_deg must be in (0, 170) degrees, got {self.fov_deg}"
+                f"CameraConfig.cone_tile = {self.cone_tile} must divide width={self.width} "
+                f"and height={self.height}"
             )
-        if not 0.0 < self.far <= 1.0:
-            raise ValueError(f"CameraConfig.far must be in (0, 1] metres, got {self.far}")
-        if not 0.0 <= self.near < self.far:
-            raise ValueError(
-                f"CameraConfig.near must be in [0, far={self.far}) metres, got {self.near}"
-            )
-        if not isinstance(self.steps, int) or not 1 <= self.steps <= 1024:
-            raise ValueError(f"CameraConfig.steps must be an int in [1, 1024], got {self.steps!r}")
-        if not 1.0 <= self.relax < 2.0:
-            raise ValueError(f"CameraConfig.relax must be in [1, 2), got {self.relax}")
-        if not (isinstance(self.cone_tile, int) and self.cone_tile >= 1
-                and self.width % self.cone_tile == 0 and self.height % self.cone_tile == 0):
-            raise ValueError(
-                f"CameraConfig.cone_tile must be an int >= 1 dividing width={self.width} and "
-                f"height={self.height}, got {self.cone_tile!r}"
-            )
-        if not isinstance(self.cone_steps, int) or not 1 <= self.cone_steps <= 1024:
-            raise ValueError(
-                f"CameraConfig.cone_steps must be an int in [1, 1024], got {self.cone_steps!r}"
-            )
-        if not self.hit_tol > 0.0:
-            raise ValueError(f"CameraConfig.hit_tol must be > 0 metres, got {self.hit_tol}")
+        check_number(c, "cone_steps", self.cone_steps, 1, 1024, integer=True)
+        check_number(c, "hit_tol", self.hit_tol, 0.0, 1.0, lo_open=True)
 
     @property
     def focal(self) -> float:

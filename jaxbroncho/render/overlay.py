@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxbroncho.checks import check_number
 from jaxbroncho.render.camera import CameraConfig
 
 
@@ -63,14 +64,14 @@ class OverlayConfig:
     depth_margin: float = 1e-3
 
     def __post_init__(self):
-        if len(self.color) != 3 or not all(0.0 <= c <= 1.0 for c in self.color):
-            raise ValueError(f"OverlayConfig.color must be 3 values in [0, 1], got {self.color!r}")
-        if not 0.0 < self.width_px <= 64.0:
-            raise ValueError(f"OverlayConfig.width_px must be in (0, 64], got {self.width_px}")
-        if not 0.0 <= self.opacity <= 1.0:
-            raise ValueError(f"OverlayConfig.opacity must be in [0, 1], got {self.opacity}")
-        if not self.depth_margin >= 0.0:
-            raise ValueError(f"OverlayConfig.depth_margin must be >= 0 m, got {self.depth_margin}")
+        c = "OverlayConfig"
+        if len(self.color) != 3:
+            raise ValueError(f"{c}.color must be 3 values in [0, 1], got {self.color!r}")
+        for i, v in enumerate(self.color):
+            check_number(c, f"color[{i}]", v, 0.0, 1.0)
+        check_number(c, "width_px", self.width_px, 0.0, 64.0, lo_open=True)
+        check_number(c, "opacity", self.opacity, 0.0, 1.0)
+        check_number(c, "depth_margin", self.depth_margin, 0.0, 1.0)
 
 
 @struct.dataclass

@@ -21,6 +21,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxbroncho.checks import check_number
 from jaxbroncho.render.camera import dot3
 
 
@@ -63,23 +64,21 @@ class ShadingConfig:
     smooth_normals: bool = False
 
     def __post_init__(self):
-        def check(name, ok, allowed):
-            if not ok:
-                raise ValueError(
-                    f"ShadingConfig.{name} must be {allowed}, got {getattr(self, name)!r}"
-                )
-
-        check("exposure_distance", self.exposure_distance > 0, "> 0 metres")
-        check("diffuse", self.diffuse >= 0, ">= 0")
-        check("specular", self.specular >= 0, ">= 0")
-        check("shininess", self.shininess >= 1, ">= 1")
+        c = "ShadingConfig"
+        check_number(c, "exposure_distance", self.exposure_distance, 0.0, 1.0, lo_open=True)
+        check_number(c, "diffuse", self.diffuse, 0.0, 100.0)
+        check_number(c, "specular", self.specular, 0.0, 100.0)
+        check_number(c, "shininess", self.shininess, 1.0, 1e4)
         for name in ("mucosa", "mucosa_light", "vessel"):
-            v = getattr(self, name)
-            check(name, len(v) == 3 and all(0.0 <= c <= 1.0 for c in v), "3 values in [0, 1]")
-        check("texture_scale", self.texture_scale > 0, "> 0 metres")
-        check("vessel_width", 0.0 <= self.vessel_width < 1.0, "in [0, 1)")
-        check("vignetting", self.vignetting >= 0, ">= 0")
-        check("gamma", self.gamma > 0, "> 0")
+            rgb = getattr(self, name)
+            if len(rgb) != 3:
+                raise ValueError(f"{c}.{name} must be 3 values in [0, 1], got {rgb!r}")
+            for i, v in enumerate(rgb):
+                check_number(c, f"{name}[{i}]", v, 0.0, 1.0)
+        check_number(c, "texture_scale", self.texture_scale, 0.0, 1.0, lo_open=True)
+        check_number(c, "vessel_width", self.vessel_width, 0.0, 1.0, hi_open=True)
+        check_number(c, "vignetting", self.vignetting, 0.0, 100.0)
+        check_number(c, "gamma", self.gamma, 0.0, 10.0, lo_open=True)
 
 
 # --------------------------------------------------------------------------
