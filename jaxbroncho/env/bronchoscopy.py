@@ -33,7 +33,7 @@ from jaxbroncho.env.config import (
     EnvConfig,
     anatomy_configs,
 )
-from jaxbroncho.env.reward import locate, remaining_path, reward_and_exit
+from jaxbroncho.env.reward import locate, remaining_path, reward_and_exit, safe_norm
 from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
 from jaxbroncho.physics.actuation import clip_actuation
 from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
@@ -248,7 +248,7 @@ class BronchoEnv(Env):
             frames=jnp.concatenate([es.frames[1:], frame[None]], 0),
             k=k,
             steps=steps,
-            travel=es.travel + jnp.sqrt(jnp.sum((tip - tip_before) ** 2) + 1e-18),
+            travel=es.travel + safe_norm(tip - tip_before),
             force_max=jnp.maximum(es.force_max, f_now),
             force_sum=es.force_sum + f_now,
             reason=reason,

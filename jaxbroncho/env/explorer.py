@@ -46,7 +46,7 @@ import jax.numpy as jnp
 from jaxbroncho import physics
 from jaxbroncho.checks import check_number
 from jaxbroncho.env.bronchoscopy import PRIOR_GENERATION, SHEATH_ACTIONS, BronchoEnv, EnvState
-from jaxbroncho.env.reward import branch_distances, locate, project_on_path
+from jaxbroncho.env.reward import branch_distances, locate, project_on_path, safe_norm
 
 # Action offsets within a tube's six (physics.ACTION_NAMES).
 INSERT, RETRACT, BENDX_POS, BENDX_NEG, BENDY_POS, BENDY_NEG = range(6)
@@ -185,7 +185,7 @@ def _misalignment(model, robot, lines, num, radius, k, cfg) -> jax.Array:
     tip, rot = physics.tip_pose(model, robot)
     ahead = jnp.clip(cfg.lookahead_radii * radius[k], cfg.lookahead_min, cfg.lookahead)
     u = aim_point(lines, num, tip, ahead, k) - tip
-    u = u / jnp.sqrt(jnp.sum(u * u) + 1e-18)
+    u = u / safe_norm(u)
     return jnp.arccos(jnp.clip(u @ rot[:, 2], -1.0, 1.0))
 
 
@@ -213,7 +213,7 @@ def explorer_action(
     ahead = jnp.clip(cfg.lookahead_radii * radius[es.k], cfg.lookahead_min, cfg.lookahead)
     aim = aim_point(lines, num, tip, ahead, es.k)
     u = aim - tip
-    u = u / jnp.sqrt(jnp.sum(u * u) + 1e-18)
+    u = u / safe_norm(u)
     ex, ey, ez = u @ rot[:, 0], u @ rot[:, 1], u @ rot[:, 2]
     err = jnp.arctan2(jnp.sqrt(ex * ex + ey * ey), ez)
     # The sheath leads to generation 3 (the convenience prior), unless it has

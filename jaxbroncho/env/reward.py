@@ -18,6 +18,11 @@ from jaxbroncho.env.config import (
 )
 
 
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm over ``axis`` with a finite gradient at zero (units of ``x``)."""
+    return jnp.sqrt(jnp.sum(x * x, axis) + 1e-18)
+
+
 def _point_polyline_distance(p: jax.Array, line: jax.Array) -> jax.Array:
     """Distance from ``p`` (3,) to a polyline (P, 3), metres."""
     a, b = line[:-1], line[1:]
@@ -77,7 +82,7 @@ def project_on_path(lines: jax.Array, num: jax.Array, tip: jax.Array, k=None):
     nk, p, _ = lines.shape
     valid = (jnp.arange(nk) < num)[:, None]
     pts = jnp.where(valid[..., None], lines, lines[num - 1, -1]).reshape(nk * p, 3)
-    seg = jnp.sqrt(jnp.sum(jnp.diff(pts, axis=0) ** 2, -1) + 1e-18)
+    seg = safe_norm(jnp.diff(pts, axis=0))
     s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
     a, b = pts[:-1], pts[1:]
     ab = b - a
@@ -104,8 +109,7 @@ def remaining_path(tip: jax.Array, lines: jax.Array, num: jax.Array, k: jax.Arra
 
 def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:
     """Angle between two vectors, rad, safe at zero length."""
-    nu = jnp.sqrt(jnp.sum(u * u) + 1e-18)
-    nv = jnp.sqrt(jnp.sum(v * v) + 1e-18)
+    nu, nv = safe_norm(u), safe_norm(v)
     c = jnp.clip(jnp.sum(u * v) / (nu * nv), -1.0, 1.0)
     # arctan2 form: finite gradient at 0 and pi, unlike arccos.
     s = jnp.sqrt(jnp.maximum(1.0 - c * c, 0.0) + 1e-18)
@@ -131,7 +135,7 @@ def reward_and_exit(
       terms: dict of r_d, r_a, r_p (= progress), r_b, r_g and the angle (rad).
     """
     angle = angle_between(robot_dir, branch_dir)
-    r_d = -jnp.sqrt(jnp.sum((tip - goal_k) ** 2) + 1e-18)
+    r_d = -safe_norm(tip - goal_k)
     r_a = -(jnp.exp(angle / jnp.pi) - 1.0)
     success = jnp.sum((tip - target) ** 2) < cfg.success_radius**2
     reason = jnp.where(

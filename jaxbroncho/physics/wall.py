@@ -29,10 +29,13 @@ import numpy as np
 from flax import struct
 from tqdm import tqdm
 
-from jaxbroncho.airways.sdf import SDFGrid, grid_distance, grid_distance_and_gradient
-
-_BRICK = 8  # cells per brick edge
-_APRON = _BRICK + 1  # lattice points per brick edge
+from jaxbroncho.airways.sdf import (
+    APRON,
+    BRICK,
+    SDFGrid,
+    grid_distance,
+    grid_distance_and_gradient,
+)
 
 
 @struct.dataclass
@@ -78,21 +81,21 @@ def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256,
     origin = np.asarray(grid.origin, np.float64)
     band = float(grid.band)
     ids = np.argwhere(table != -1)
-    ax = np.arange(-1, _APRON + 1)
+    ax = np.arange(-1, APRON + 1)
     local = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)  # (11**3, 3)
 
     def lookup(g, corner):  # (3,) lattice index of a brick's point (0, 0, 0) -> (11, 11, 11)
         pts = origin + (corner[None, :] + local) * h
         d = jax.vmap(lambda q: grid_distance(g, q))(pts.astype(jnp.float32))
-        return d.reshape((_APRON + 2,) * 3)
+        return d.reshape((APRON + 2,) * 3)
 
     # One compiled lookup kernel, called per chunk of bricks from Python so
     # the bar counts bricks done; the grid is an argument, not a constant
     # compiled into the program.
     lookup_chunk = jax.jit(jax.vmap(lookup, in_axes=(None, 0)))
     pad = (-len(ids)) % chunk
-    corners = np.concatenate([ids * _BRICK, np.zeros((pad, 3), ids.dtype)]).astype(np.float32)
-    d = np.empty((len(corners),) + (_APRON + 2,) * 3, np.float32)
+    corners = np.concatenate([ids * BRICK, np.zeros((pad, 3), ids.dtype)]).astype(np.float32)
+    d = np.empty((len(corners),) + (APRON + 2,) * 3, np.float32)
     with tqdm(total=len(ids), desc="contact field", unit="brick", disable=not progress,
               leave=False) as bar:
         for s in range(0, len(corners), chunk):
@@ -109,7 +112,7 @@ def contact_field(grid: SDFGrid, reach: float = 3e-3, chunk: int = 256,
     out = np.ones(table.shape, np.int32)  # empty SDF bricks read ``far``: tissue
     out[tuple(ids[lumen].T)] = 0
     out[tuple(ids[keep].T)] = 2 + np.arange(int(keep.sum()), dtype=np.int32)
-    const = np.zeros((2, _APRON, _APRON, _APRON, 4), np.float32)
+    const = np.zeros((2, APRON, APRON, APRON, 4), np.float32)
     const[0, ..., 0] = -reach
     const[1, ..., 0] = float(grid.far)
     stored = np.concatenate([val[keep][..., None], grad[keep]], -1).astype(np.float32)
@@ -126,17 +129,17 @@ def field_depth_and_normal(field: ContactField, p: jax.Array):
     dn (3, 3) 1/m and dd (3,), both exact derivatives of the interpolants.
     """
     dt = p.dtype
-    hi = jnp.asarray([s * _BRICK for s in field.table.shape], dt) - 1e-3
+    hi = jnp.asarray([s * BRICK for s in field.table.shape], dt) - 1e-3
     u = jnp.clip((p - field.origin.astype(dt)) * field.inv_spacing.astype(dt), 0.0, hi)
     iu = jnp.floor(u).astype(jnp.int32)
     f = u - iu
-    c = iu // _BRICK
-    i = iu - c * _BRICK
+    c = iu // BRICK
+    i = iu - c * BRICK
     bid = field.table[c[0], c[1], c[2]]
     # The cell's 2 x 2 x 2 corners as one window of the (brick, i, j, k, 4)
     # view: one gather of 32 floats (four runs of 8) per sample instead of
     # eight of 4, the same values in the same (dx, dy, dz) order.
-    lattice = field.data.reshape(-1, _APRON, _APRON, _APRON, 4)
+    lattice = field.data.reshape(-1, APRON, APRON, APRON, 4)
     v = jax.lax.dynamic_slice(lattice, (bid, i[0], i[1], i[2], 0),
                               (1, 2, 2, 2, 4)).reshape(8, 4).astype(dt)
     # The interpolants as sums over the eight corners written out term by

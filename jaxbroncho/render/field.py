@@ -27,15 +27,14 @@ from flax import struct
 from tqdm import tqdm
 
 from jaxbroncho.airways.sdf import (
+    APRON,
+    BRICK,
     Capsules,
     SDFGrid,
     analytic_distance,
     grid_distance,
     grid_distance_and_gradient,
 )
-
-BRICK = 8  # cells per brick edge
-APRON = BRICK + 1  # samples per brick edge
 
 
 @struct.dataclass
