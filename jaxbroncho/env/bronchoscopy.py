@@ -269,16 +269,10 @@ class BronchoEnv(Env):
     # -- pieces ----------------------------------------------------------------
     @staticmethod
     def check_action(action) -> tuple[jax.Array, jax.Array]:
-        """Validate an action: concrete ones must be ints in [0, 12) (ValueError);
-        traced ones are clipped into range. Returns (action int32, clipped flag)."""
-        if not isinstance(action, jax.core.Tracer):
-            a = np.asarray(action)
-            if a.shape != () or not np.issubdtype(a.dtype, np.integer):
-                raise ValueError(
-                    f"action must be a single integer in [0, {NUM_ACTIONS}), got {action!r}"
-                )
-            if not 0 <= int(a) < NUM_ACTIONS:
-                raise ValueError(f"action {int(a)} is out of range [0, {NUM_ACTIONS})")
+        """Validate an action: concrete ones must be ints in [0, 12) (ValueError,
+        ``physics.check_action``); traced ones are clipped into range. Returns
+        (action int32, clipped flag)."""
+        physics.check_action(action)
         a = jnp.asarray(action)
         a = (
             a.astype(jnp.int32)

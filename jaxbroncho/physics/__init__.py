@@ -5,7 +5,7 @@ Pipeline of one step (``step``): ``apply_action`` -> ``solve``. Everything is
 pure, for one robot, differentiable (implicitly through the equilibrium).
 """
 
-from jaxbroncho.physics.actuation import Actuation
+from jaxbroncho.physics.actuation import Actuation, check_action
 from jaxbroncho.physics.config import (
     ACTION_NAMES,
     NUM_ACTIONS,
@@ -39,6 +39,7 @@ __all__ = [
     "apply_action",
     "apply_actuation",
     "backbone",
+    "check_action",
     "contact_force_max",
     "contact_field",
     "contact_force_mean",
