@@ -1,14 +1,21 @@
-"""``python -m jaxbroncho.evaluate RUN``: evaluate a trained agent saved under a run folder.
+"""``python -m jaxbroncho.evaluate``: the paper's metrics for a trained agent or a baseline.
 
   python -m jaxbroncho.evaluate runs/ul5-small --trials 80 --json --out ul5_agent.gif
   python -m jaxbroncho.evaluate runs/ul5-small --task UR5      # another target, same agent
+  python -m jaxbroncho.evaluate --method aea --task UL5 --trials 80 --seeds 3 --json
 
 RUN is the ``--logdir`` of ``python -m jaxbroncho.train`` (it holds
-``checkpoints/`` and ``encoder/``). The latest checkpoint's agent runs
+``checkpoints/`` and ``encoder/``): the latest checkpoint's agent runs
 ``--trials`` randomised episodes, greedy and sampled, on the run's case and
-task or on ``--case``/``--task``; ``--out`` writes a video of greedy trial 0
-(its view beside the robot in the airway). With ``--json`` the last line is
-one JSON object.
+task or on ``--case``/``--task``. ``--method aea`` (the paper's image-based
+baseline, ``agents/baselines.py``) or ``--method explorer`` (the scripted
+look-ahead explorer, without replanning) needs no run. ``--seeds N`` repeats
+the trials with N reset seeds (``--seed``, ``--seed + 1``, ...) and reports
+SR as the mean and standard deviation over them, the paper's form; the
+other metrics pool every trial. F max and F avg are also given in the
+paper's unit, 0.1 N (``f_max_01n``, ``f_avg_01n``). ``--out`` writes a
+video of trial 0 of the first seed (its view beside the robot in the
+airway). With ``--json`` the last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -18,14 +25,39 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
+METHODS = ("agent", "aea", "explorer")
+
+
+def pooled(summaries: list[dict], metrics: list[dict]) -> dict:
+    """The paper's Table I row over seeds: SR mean and std (percent) over the
+    seeds' summaries; NA and TL over the successful trials of all seeds; F
+    max and F avg over all trials (N and 0.1 N)."""
+    from jaxbroncho.env.rollout import summarise
+
+    sr = np.array([100.0 * s["success_rate"] for s in summaries])
+    allm = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
+    total = summarise(allm)
+    return {"sr": float(sr.mean()), "sr_std": float(sr.std()), "na": total["mean_actions"],
+            "tl": total["tl"], "f_max": total["f_max"], "f_avg": total["f_mean"],
+            "f_max_01n": 10.0 * total["f_max"], "f_avg_01n": 10.0 * total["f_mean"],
+            "generation_reached": total["generation_reached"], "exits": total["exits"],
+            "trials": total["trials"], "seeds": len(summaries),
+            "sr_per_seed": [float(v) for v in sr]}
+
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="the training run folder (train --logdir)")
-    ap.add_argument("--task", default=None, help="default: the run's task")
-    ap.add_argument("--case", default=None, help="default: the run's case")
-    ap.add_argument("--trials", type=int, default=80)
-    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("run", nargs="?", default=None,
+                    help="the training run folder (train --logdir); --method agent only")
+    ap.add_argument("--method", default="agent", choices=METHODS,
+                    help="agent (a trained run), aea (the image-based baseline) or explorer")
+    ap.add_argument("--task", default=None, help="default: the run's task (baselines: UL5)")
+    ap.add_argument("--case", default=None, help="default: the run's case (baselines: default)")
+    ap.add_argument("--trials", type=int, default=80, help="trials per seed")
+    ap.add_argument("--seeds", type=int, default=1, help="reset seeds (SR mean +- std)")
+    ap.add_argument("--seed", type=int, default=1000, help="the first reset seed")
     ap.add_argument("--greedy-only", action="store_true", help="skip the sampled policy")
     ap.add_argument("--out", default=None, help="video of greedy trial 0 (.gif or .mp4)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
@@ -35,8 +67,67 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     if args.trials < 1:
         raise SystemExit(f"evaluate: --trials {args.trials}: use at least 1")
+    if args.seeds < 1:
+        raise SystemExit(f"evaluate: --seeds {args.seeds}: use at least 1")
     if args.out and not args.out.lower().endswith((".gif", ".mp4")):
         raise SystemExit(f"evaluate: --out {args.out!r}: use a .gif or .mp4 file")
+    if args.method == "agent" and args.run is None:
+        raise SystemExit("evaluate: give a training run folder, or a baseline with --method")
+    if args.method != "agent" and args.run is not None:
+        raise SystemExit(f"evaluate: --method {args.method} takes no run folder")
+    out = run_agent(args) if args.method == "agent" else run_baseline(args)
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+
+
+def run_baseline(args) -> dict:
+    """AEA or the explorer over ``args.seeds`` x ``args.trials`` episodes."""
+    from jaxbroncho.env import BronchoEnv, EnvConfig
+
+    task, case = args.task or "UL5", args.case or "default"
+    try:
+        # The paper gives its baselines the convenience prior.
+        env_cfg = EnvConfig(case=case, task=task, prior=True)
+    except ValueError as err:
+        raise SystemExit(f"evaluate: {err}") from None
+    import jax
+
+    from jaxbroncho.agents.pipeline import use_compilation_cache
+    from jaxbroncho.env.rollout import make_policy, policy_step, reset_keys, run_episodes, summarise
+
+    use_compilation_cache()
+    progress = not args.no_progress
+    env = BronchoEnv(env_cfg, progress=progress)
+    if args.method == "aea":
+        from jaxbroncho.agents.baselines import aea_action
+
+        policy = lambda es, key: aea_action(env, es, key)  # noqa: E731
+    else:
+        policy = make_policy(env, "explorer")
+    step = policy_step(env, policy)
+    reset = jax.jit(jax.vmap(env.reset))
+    summaries, metrics, trace = [], [], []
+    for i in range(args.seeds):
+        seed = args.seed + i
+        log = np.full((args.trials, env.config.max_actions), -1, np.int32)
+        state, tr = run_episodes(env, step, reset(reset_keys(seed, args.trials)),
+                                 jax.random.PRNGKey(seed), log, record=bool(args.out) and i == 0,
+                                 progress=progress, desc=f"{args.method} seed {seed}")
+        m = {k: np.array(v) for k, v in state.metrics.items()}
+        summaries.append(summarise(m))
+        metrics.append(m)
+        trace = trace or tr
+    out = {"method": args.method, "case": case, "task": task, **pooled(summaries, metrics)}
+    if args.out:
+        from jaxbroncho.env.video import write_video
+
+        write_video(env, trace, args.out)
+        out["video"] = args.out
+    return out
+
+
+def run_agent(args) -> dict:
+    """A trained run's latest checkpoint, greedy (and sampled) over the seeds."""
     from jaxbroncho.agents import checkpoint as ckpt
 
     try:
@@ -56,26 +147,29 @@ def main(argv=None) -> None:
     progress = not args.no_progress
     run = Run(cfg, Path(args.run), progress=progress)
     params, norm, env_steps = run.load_agent(step)
-    evaluate = Evaluator(run.env, run.agent)  # one compiled step for both policies
-    greedy, _, trace = evaluate(params, norm, args.trials, True, args.seed,
-                                record=bool(args.out), progress=progress)
-    out = {"run": str(args.run), "step": step, "env_steps": env_steps, "case": cfg.case,
-           "task": cfg.task, "eval_success_rate": greedy["success_rate"],
-           "na": greedy["mean_actions"], "tl": greedy["tl"], "f_max": greedy["f_max"],
-           "f_mean": greedy["f_mean"], "generation_reached": greedy["generation_reached"],
-           "exits": greedy["exits"], "trials": greedy["trials"]}
+    evaluate = Evaluator(run.env, run.agent)  # one compiled step for every seed and policy
+
+    def over_seeds(greedy: bool):
+        runs = [evaluate(params, norm, args.trials, greedy, args.seed + i,
+                         record=greedy and bool(args.out) and i == 0, progress=progress)
+                for i in range(args.seeds)]
+        return [r[0] for r in runs], [r[1] for r in runs], runs[0][2]
+
+    sums, mets, trace = over_seeds(True)
+    greedy = pooled(sums, mets)
+    out = {"method": "agent", "run": str(args.run), "step": step, "env_steps": env_steps,
+           "case": cfg.case, "task": cfg.task, **greedy,
+           "eval_success_rate": greedy["sr"] / 100.0, "f_mean": greedy["f_avg"]}
     if not args.greedy_only:
-        sampled, _, _ = evaluate(params, norm, args.trials, False, args.seed,
-                                 progress=progress)
-        out["eval_success_rate_sampled"] = sampled["success_rate"]
+        sampled = pooled(*over_seeds(False)[:2])
+        out["eval_success_rate_sampled"] = sampled["sr"] / 100.0
         out["eval_sampled"] = sampled
     if args.out:
         from jaxbroncho.env.video import write_video
 
         write_video(run.env, trace, args.out)
         out["video"] = args.out
-    out["wall_s"] = round(time.perf_counter() - t0, 1)
-    print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+    return out
 
 
 if __name__ == "__main__":

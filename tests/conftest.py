@@ -51,6 +51,7 @@ def small_airway():
 GROUPS = {
     "tests/env/test_env.py": "env-session",
     "tests/env/test_explorer.py": "env-session",
+    "tests/env/test_aea.py": "env-session",
     "tests/physics/test_physics.py": "physics",
     "tests/physics/test_chain_solve.py": "physics",
 }

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
@@ -71,6 +72,10 @@ def policy_apply(agent: Agent, params, norm: Normaliser, obs: dict):
 
 def encode_apply(agent: Agent, params, norm: Normaliser, obs: dict):
     """The states s (B, state_size) of a batched observation dict."""
+    frames, proprio = obs["pixels/frames"], obs["proprio"]
+    size = agent.image_size
+    chex.assert_shape(frames, (None, 3, size, size, 3))
+    chex.assert_shape(proprio, (frames.shape[0], agent.proprio_size))
     return agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]), method=Agent.encode)
 
 

@@ -57,7 +57,10 @@ def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerC
     raise ValueError(f"unknown policy {name!r}; use one of {', '.join(POLICIES)}")
 
 
-def _step_fn(env: BronchoEnv, policy):
+def policy_step(env: BronchoEnv, policy):
+    """jit(vmap): (state (n, ...), keys (n, 2)) -> (state, action (n,)) for a policy
+    ``(EnvState, key) -> action`` of one env; finished episodes stay as they ended."""
+
     def one_step(state, key):  # one environment; vmapped below
         action = policy(state.pipeline_state, key)
         nxt = env.step(state, action)
@@ -166,7 +169,7 @@ def run_trials(
     if not 0 <= replan_generation <= 32:
         raise ValueError(f"replan_generation = {replan_generation}: use a generation in [0, 32]")
     reset = jax.jit(jax.vmap(env.reset))
-    step = _step_fn(env, policy)
+    step = policy_step(env, policy)
     key, _ = jax.random.split(jax.random.PRNGKey(seed))
     k_replan = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     state = reset(reset_keys(seed, trials))

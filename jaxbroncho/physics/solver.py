@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from functools import partial
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -392,6 +393,7 @@ def solve(model: RobotModel, grid: SDFGrid | ContactField, state: RobotState, en
     dt = state.theta.dtype
     tip_force = jnp.zeros(3, dt) if tip_force is None else jnp.asarray(tip_force, dt)
     entry, entry_dir = jnp.asarray(entry, dt), jnp.asarray(entry_dir, dt)
+    chex.assert_shape([entry, entry_dir, tip_force], (3,))
     base = rod.base_frame(entry_dir)
     frac, theta0, it, done, residual = stall_search(model, grid, state, entry, base, tip_force)
     act = _lerp(state.solved_actuation, state.actuation, frac)

@@ -13,6 +13,7 @@ This module must not import physics: the pose is the caller's business.
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -132,6 +133,8 @@ def render(
       rgb: (H, W, 3) float in [0, 1]; row 0 is the top of the image.
       depth: (H, W) float, metres: z-depth; ``cfg.far`` where nothing is hit.
     """
+    chex.assert_shape(position, (3,))
+    chex.assert_shape(rotation, (3, 3))
     field = as_field(field)
     segs: Segments2D | None = None
     if centerline is not None:
