@@ -7,7 +7,8 @@
 RUN is the ``--logdir`` of ``python -m jaxbroncho.train`` (it holds
 ``checkpoints/`` and ``encoder/``): the latest checkpoint's agent runs
 ``--trials`` randomised episodes, greedy and sampled, on the run's case and
-task or on ``--case``/``--task``. ``--method aea`` (the paper's image-based
+task or on ``--case``/``--task``. ``--method dqnn RUN`` evaluates a DQNN
+run (``python -m jaxbroncho.agents.dqn``) greedily. ``--method aea`` (the paper's image-based
 baseline, ``agents/baselines.py``) or ``--method explorer`` (the scripted
 look-ahead explorer, without replanning) needs no run. ``--seeds N`` repeats
 the trials with N reset seeds (``--seed``, ``--seed + 1``, ...) and reports
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-METHODS = ("agent", "aea", "explorer")
+METHODS = ("agent", "aea", "explorer", "dqnn")
 
 
 def pooled(summaries: list[dict], metrics: list[dict]) -> dict:
@@ -52,7 +53,8 @@ def main(argv=None) -> None:
     ap.add_argument("run", nargs="?", default=None,
                     help="the training run folder (train --logdir); --method agent only")
     ap.add_argument("--method", default="agent", choices=METHODS,
-                    help="agent (a trained run), aea (the image-based baseline) or explorer")
+                    help="agent (a trained run), dqnn (a DQNN run), aea (the image-based "
+                         "baseline) or explorer")
     ap.add_argument("--task", default=None, help="default: the run's task (baselines: UL5)")
     ap.add_argument("--case", default=None, help="default: the run's case (baselines: default)")
     ap.add_argument("--trials", type=int, default=80, help="trials per seed")
@@ -71,9 +73,11 @@ def main(argv=None) -> None:
         raise SystemExit(f"evaluate: --seeds {args.seeds}: use at least 1")
     if args.out and not args.out.lower().endswith((".gif", ".mp4")):
         raise SystemExit(f"evaluate: --out {args.out!r}: use a .gif or .mp4 file")
-    if args.method == "agent" and args.run is None:
-        raise SystemExit("evaluate: give a training run folder, or a baseline with --method")
-    if args.method != "agent" and args.run is not None:
+    if args.method in ("agent", "dqnn") and args.run is None:
+        raise SystemExit(f"evaluate: --method {args.method} needs a run folder"
+                         if args.method == "dqnn" else
+                         "evaluate: give a training run folder, or a baseline with --method")
+    if args.method in ("aea", "explorer") and args.run is not None:
         raise SystemExit(f"evaluate: --method {args.method} takes no run folder")
     out = run_agent(args) if args.method == "agent" else run_baseline(args)
     out["wall_s"] = round(time.perf_counter() - t0, 1)

@@ -16,7 +16,7 @@ import numpy as np
 from jaxbroncho.agents.data import Normaliser
 from jaxbroncho.agents.networks import Agent
 from jaxbroncho.agents.ppo import policy_apply
-from jaxbroncho.env.rollout import reset_keys, run_episodes, summarise
+from jaxbroncho.env.rollout import reset_keys, run_episodes, step_unfinished, summarise
 
 
 def make_step(env, agent: Agent):
@@ -31,13 +31,7 @@ def make_step(env, agent: Agent):
         logits, _ = policy_apply(agent, params, norm, state.obs)
         sampled = jax.vmap(jax.random.categorical)(keys, logits)
         action = jnp.where(greedy, jnp.argmax(logits, axis=-1), sampled).astype(jnp.int32)
-        nxt = jax.vmap(env.step)(state, action)
-        done = state.done > 0
-
-        def keep(a, b):
-            return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
-
-        return jax.tree.map(keep, state, nxt), action
+        return step_unfinished(env, state, action), action
 
     return jax.jit(step)
 

@@ -57,17 +57,24 @@ def make_policy(env: BronchoEnv, name: str, explorer: ExplorerConfig = ExplorerC
     raise ValueError(f"unknown policy {name!r}; use one of {', '.join(POLICIES)}")
 
 
+def step_unfinished(env: BronchoEnv, state, action: jax.Array):
+    """``vmap(env.step)`` of a batch (n, ...) with actions (n,), where the episodes
+    that had already finished stay as they ended."""
+    nxt = jax.vmap(env.step)(state, action)
+    done = state.done > 0
+    return jax.tree.map(
+        lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b), state, nxt)
+
+
 def policy_step(env: BronchoEnv, policy):
-    """jit(vmap): (state (n, ...), keys (n, 2)) -> (state, action (n,)) for a policy
+    """jit: (state (n, ...), keys (n, 2)) -> (state, action (n,)) for a policy
     ``(EnvState, key) -> action`` of one env; finished episodes stay as they ended."""
 
-    def one_step(state, key):  # one environment; vmapped below
-        action = policy(state.pipeline_state, key)
-        nxt = env.step(state, action)
-        done = state.done > 0  # finished episodes stay as they ended
-        return jax.tree.map(lambda a, b: jnp.where(done, a, b), state, nxt), action
+    def step(state, keys):
+        action = jax.vmap(policy)(state.pipeline_state, keys)
+        return step_unfinished(env, state, action), action
 
-    return jax.jit(jax.vmap(one_step))
+    return jax.jit(step)
 
 
 @jax.jit

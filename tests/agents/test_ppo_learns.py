@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.base import Env, State
+from corridor import N_BACKBONE, SIZE, Corridor
 
 from jaxbroncho.agents import preset
 from jaxbroncho.agents.data import Normaliser
@@ -22,56 +22,6 @@ from jaxbroncho.agents.networks import Agent
 from jaxbroncho.agents.pipeline import init_params
 from jaxbroncho.agents.ppo import TrainState, make_optimizer, make_update
 from jaxbroncho.env.wrappers import CachedAutoReset
-
-GOAL, LIMIT, SIZE, N_BACKBONE = 4, 16, 16, 8
-
-
-class Corridor(Env):
-    """Action 0 steps forward, 1 back, the other ten do nothing; the goal is 4 steps away.
-
-    Reward: the progress (+-1) and +10 on reaching the goal. Episodes are cut
-    (truncated) after 16 steps. The frame shows the position as a bright column.
-    """
-
-    def _obs(self, x):
-        col = (jnp.arange(SIZE) == 2 * x + 2).astype(jnp.uint8) * 255
-        frame = jnp.broadcast_to(col[None, :, None], (SIZE, SIZE, 3))
-        return {"pixels/frames": jnp.stack([frame] * 3),
-                "proprio": jnp.full((3 * N_BACKBONE,), x / GOAL, jnp.float32)}
-
-    def _metrics(self, x, t):
-        return {"episode/success": (x >= GOAL).astype(jnp.float32),
-                "episode/actions": t.astype(jnp.float32)}
-
-    def reset(self, rng):
-        x = jnp.zeros((), jnp.int32)
-        ps = {"x": x, "t": jnp.zeros((), jnp.int32)}
-        z = jnp.zeros(())
-        return State(pipeline_state=ps, obs=self._obs(x), reward=z, done=z,
-                     metrics=self._metrics(x, ps["t"]), info={"truncation": z})
-
-    def step(self, state, action):
-        x, t = state.pipeline_state["x"], state.pipeline_state["t"] + 1
-        nx = jnp.clip(x + jnp.where(action == 0, 1, jnp.where(action == 1, -1, 0)), 0, GOAL)
-        success = nx >= GOAL
-        timeout = (t >= LIMIT) & ~success
-        reward = (nx - x).astype(jnp.float32) + 10.0 * success
-        info = dict(state.info, truncation=timeout.astype(jnp.float32))
-        return state.replace(pipeline_state={"x": nx, "t": t}, obs=self._obs(nx), reward=reward,
-                             done=(success | timeout).astype(jnp.float32),
-                             metrics=self._metrics(nx, t), info=info)
-
-    @property
-    def observation_size(self):
-        return {"pixels/frames": (3, SIZE, SIZE, 3), "proprio": (3 * N_BACKBONE,)}
-
-    @property
-    def action_size(self):
-        return 12
-
-    @property
-    def backend(self):
-        return "toy"
 
 
 @pytest.mark.parametrize("freeze", [False, True], ids=["fine-tuned", "frozen"])
