@@ -166,12 +166,7 @@ class BronchoEnv(Env):
         with zero jitter a key gives the episode it gave then.
         """
         k_task, k_stiff, k_start = jax.random.split(rng, 3)
-        if len(self.airways) == 1:
-            task = jax.random.randint(k_task, (), 0, self.tasks.size)
-        else:  # an anatomy uniformly, then one of its targets
-            k_anatomy, k_row = jax.random.split(k_task)
-            a = jax.random.randint(k_anatomy, (), 0, len(self.airways))
-            task = self._anatomy_first[a] + jax.random.randint(k_row, (), 0, self._anatomy_rows[a])
+        task = self.draw_task(k_task)
         j = self.config.stiffness_jitter
         stiffness = jax.random.uniform(k_stiff, (2,), minval=1.0 - j, maxval=1.0 + j)
         model = self.robot_model(stiffness)
@@ -206,6 +201,17 @@ class BronchoEnv(Env):
             metrics=self._metrics(es, robot, zero, jnp.zeros((), bool), brightness),
             info=info,
         )
+
+    def draw_task(self, key: jax.Array) -> jax.Array:
+        """() int32: the task row of a reset, from its key: uniform over the rows
+        (one anatomy), or an anatomy uniformly, then one of its targets."""
+        if len(self.airways) == 1:
+            task = jax.random.randint(key, (), 0, self.tasks.size)
+        else:
+            k_anatomy, k_row = jax.random.split(key)
+            a = jax.random.randint(k_anatomy, (), 0, len(self.airways))
+            task = self._anatomy_first[a] + jax.random.randint(k_row, (), 0, self._anatomy_rows[a])
+        return task.astype(jnp.int32)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One action. ``action``: () int in [0, 12); out of range raises (concrete)

@@ -9,7 +9,7 @@ convex boxes (CathSim decomposes vessels into convex hulls). Each env step
 applies one action and runs ``substeps`` implicit steps of 1 ms, enough for
 the heavily damped chain to come to rest (checked and reported).
 
-Knows nothing of JAX; used only by ``jaxbroncho.bench``.
+Knows nothing of JAX; used only by ``jaxbroncho.physics.bench``.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWr
 from jaxbroncho.airways import build_airway
 from jaxbroncho.env import EnvConfig
 from jaxbroncho.env.bronchoscopy import BronchoEnv
-from jaxbroncho.env.config import EXIT_NUMERICAL, anatomy_configs
+from jaxbroncho.env.config import EXIT_NUMERICAL, EXIT_TIME, anatomy_configs
 from jaxbroncho.env.tasks import target_branches
 
 
@@ -33,6 +33,49 @@ def test_reset_and_step_observations(env, jitted):
     assert float(s2.metrics["step/brightness"]) == pytest.approx(
         np.asarray(s2.obs["pixels/frames"])[2].mean() / 255.0, abs=2e-3
     )
+
+
+def test_step_reward_in_the_straight_trachea_by_hand(env, jitted, first_state):
+    """Eq. 1-3 recomputed with numpy from the step's own pose: r_d is the distance from
+    the tip to g_0 (the trachea's end), r_a from the angle between the tip's last two
+    elements and the trachea, r_p the tip's advance along the trachea's axis."""
+    s0 = first_state
+    s1 = jitted[1](s0, jnp.int32(0))  # insert 3 mm
+    es, t = s1.pipeline_state, env.tasks
+    assert int(es.k) == 0
+    nodes = np.asarray(es.robot.nodes, np.float64)
+    tip, tip0 = nodes[-1], np.asarray(s0.pipeline_state.robot.nodes[-1], np.float64)
+    g0 = np.asarray(t.ends[es.task, 0], np.float64)
+    axis = g0 - np.asarray(t.starts[es.task, 0], np.float64)
+    r_d = -np.linalg.norm(tip - g0)
+    d = nodes[-1] - nodes[-3]
+    angle = np.arccos(np.dot(d, axis) / np.linalg.norm(d) / np.linalg.norm(axis))
+    r_a = -(np.exp(angle / np.pi) - 1.0)
+    terms = s1.info["terms"]
+    assert float(terms["r_d"]) == pytest.approx(r_d, rel=1e-4)
+    assert float(terms["r_a"]) == pytest.approx(r_a, rel=1e-3, abs=1e-6)
+    cfg = env.config
+    assert float(s1.reward) == pytest.approx(cfg.w_distance * r_d + cfg.w_angle * r_a, rel=1e-4)
+    # The generated trachea is nearly straight: progress is the advance along its chord.
+    advance = np.dot(tip - tip0, axis / np.linalg.norm(axis))
+    assert advance == pytest.approx(3e-3, rel=0.1)
+    assert float(terms["r_p"]) == pytest.approx(advance, rel=0.02)
+    assert float(terms["r_b"]) == 0.0 and float(terms["r_g"]) == 0.0
+
+
+def test_time_limit_is_a_truncation(env, jitted, first_state):
+    """The step that reaches max_actions ends the episode as a truncation ('max_actions'),
+    with the step's own reward and no exit penalty."""
+    last = first_state.replace(pipeline_state=first_state.pipeline_state.replace(
+        steps=jnp.int32(env.config.max_actions - 1)))
+    s = jitted[1](last, jnp.int32(0))
+    assert int(s.pipeline_state.reason) == EXIT_TIME
+    assert float(s.done) == 1.0 and float(s.info["truncation"]) == 1.0
+    assert float(s.info["terms"]["r_b"]) == 0.0
+    one_before = first_state.replace(pipeline_state=first_state.pipeline_state.replace(
+        steps=jnp.int32(env.config.max_actions - 2)))
+    s = jitted[1](one_before, jnp.int32(0))
+    assert float(s.done) == 0.0 and float(s.info["truncation"]) == 0.0
 
 
 def test_reset_without_jitter_is_one_fixed_start(env, jitted):
@@ -95,11 +138,13 @@ def test_random_target_mode(small_airway_env, env):
     branches = target_branches(small_airway_env, cfg)
     assert len(branches) > 10
     renv = BronchoEnv(cfg, airway=small_airway_env, robot=env.robot_config, camera=env.camera)
-    draws = {
-        int(jax.random.randint(k, (), 0, renv.tasks.size))
-        for k in jax.random.split(jax.random.PRNGKey(0), 20)
-    }
-    assert len(draws) > 5
+    # The draw reset makes (BronchoEnv.draw_task), over 20 keys: many targets, all
+    # in the generations asked for (a path to generation g has g + 1 branches).
+    draws = np.asarray(jax.jit(jax.vmap(renv.draw_task))(jax.random.split(jax.random.PRNGKey(0),
+                                                                            20)))
+    assert len(set(draws.tolist())) > 5
+    generations = np.asarray(renv.tasks.num)[draws] - 1
+    assert generations.min() >= 2 and generations.max() <= 4
     with pytest.raises(ValueError, match="random_generations"):
         EnvConfig(task="random", random_generations=(5, 2))
 
@@ -127,11 +172,27 @@ def test_gymnasium_adapter(env):
     from jaxbroncho.env.gym import BronchoVectorEnv
 
     venv = BronchoVectorEnv(env, num_envs=2, seed=0)
-    obs, _ = venv.reset()
+    with pytest.raises(RuntimeError, match="reset"):
+        venv.step(np.array([0, 0]))
+    obs, _ = venv.reset(seed=0)
+    again, _ = venv.reset(seed=0)
+    np.testing.assert_array_equal(obs["proprio"], again["proprio"])  # reset(seed) repeats
     assert venv.single_observation_space["frames"].contains(obs["frames"][0])
+    # Env 0 one action before the limit: this step truncates it, and (same-step
+    # auto-reset) returns its next episode's first observation, with the finished
+    # episode's last one and metrics in infos.
+    st = venv._state
+    venv._state = st.replace(pipeline_state=st.pipeline_state.replace(
+        steps=st.pipeline_state.steps.at[0].set(env.config.max_actions - 1)))
     obs, rew, term, trunc, infos = venv.step(np.array([0, 6]))
     assert obs["proprio"].shape == (2, 24) and rew.shape == (2,)
-    assert term.dtype == bool and trunc.dtype == bool and "final_obs" in infos
+    assert term.dtype == bool and trunc.dtype == bool
+    assert trunc.tolist() == [True, False] and term.tolist() == [False, False]
+    assert infos["_final_obs"].tolist() == [True, False]
+    assert infos["metrics"]["episode/actions"][0] == env.config.max_actions
+    fresh, last = obs["frames"][0], infos["final_obs"]["frames"][0]
+    np.testing.assert_array_equal(fresh[0], fresh[2])  # a reset repeats its first frame
+    assert not np.array_equal(last[1], last[2])  # the finished episode had moved
     with pytest.raises(ValueError, match="actions"):
         venv.step(np.array([0, 12]))
 
