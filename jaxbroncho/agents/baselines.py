@@ -9,8 +9,9 @@ before generation 3, endoscope actions after). Our rules, one step:
    tip's projection on it to ``ahead`` metres further along.
 2. What the image shows of it: a point is drawn where it lies in front of
    the camera, inside the field of view, and nothing stands between it and
-   the lens (the SDF is negative, lumen, at ``sight_samples`` points of the
-   sight line). This is the centreline overlay's own visibility test
+   the lens (the wall distance is negative, lumen, at ``sight_samples``
+   points of the sight line; read from the env's contact field, the walls
+   the physics sees). This is the centreline overlay's own visibility test
    (``render.overlay`` draws the projected path with a depth test), done on
    the geometry instead of segmenting the drawn pixels, which would find
    the same points.
@@ -34,10 +35,10 @@ import jax
 import jax.numpy as jnp
 
 from jaxbroncho import physics
-from jaxbroncho.airways import grid_distance
 from jaxbroncho.checks import check_number
 from jaxbroncho.env.bronchoscopy import PRIOR_GENERATION, SHEATH_ACTIONS, BronchoEnv, EnvState
 from jaxbroncho.env.reward import project_on_path
+from jaxbroncho.physics.wall import field_depth_and_normal
 
 # Action offsets within a tube's six (physics.ACTION_NAMES).
 INSERT, RETRACT, BEND_X_POS, BEND_X_NEG, BEND_Y_POS, BEND_Y_NEG = range(6)
@@ -110,8 +111,10 @@ def centreline_in_view(env: BronchoEnv, es: EnvState, cfg: AEAConfig):
     inside = front & (jnp.abs(u) <= 1.0) & (jnp.abs(v) <= 1.0)
     frac = jnp.arange(1, cfg.sight_samples + 1) / (cfg.sight_samples + 1)
     sight = pos + frac[:, None, None] * (q - pos)[None]  # (M, S, 3)
-    sdf = jax.vmap(jax.vmap(lambda p: grid_distance(env.grid, p)))(sight)
-    return u, v, inside & jnp.all(sdf < 0.0, axis=0)
+    # The contact field rather than env.grid: the step's program holds it already
+    # (the grid would add a 0.4 GB constant and its compile time).
+    dist = jax.vmap(jax.vmap(lambda p: field_depth_and_normal(env.contact, p)[0]))(sight)
+    return u, v, inside & jnp.all(dist < 0.0, axis=0)
 
 
 def aea_action(env: BronchoEnv, es: EnvState, key: jax.Array,
