@@ -85,30 +85,18 @@ def main(argv=None) -> None:
 
 
 def run_baseline(args) -> dict:
-    """AEA or the explorer over ``args.seeds`` x ``args.trials`` episodes."""
-    from jaxbroncho.env import BronchoEnv, EnvConfig
-
-    task, case = args.task or "UL5", args.case or "default"
-    try:
-        # The paper gives its baselines the convenience prior.
-        env_cfg = EnvConfig(case=case, task=task, prior=True)
-    except ValueError as err:
-        raise SystemExit(f"evaluate: {err}") from None
+    """AEA, the explorer or a DQNN run over ``args.seeds`` x ``args.trials`` episodes."""
     import jax
 
     from jaxbroncho.agents.pipeline import use_compilation_cache
-    from jaxbroncho.env.rollout import make_policy, policy_step, reset_keys, run_episodes, summarise
+    from jaxbroncho.env.rollout import reset_keys, run_episodes, summarise
 
     use_compilation_cache()
     progress = not args.no_progress
-    env = BronchoEnv(env_cfg, progress=progress)
-    if args.method == "aea":
-        from jaxbroncho.agents.baselines import aea_action
-
-        policy = lambda es, key: aea_action(env, es, key)  # noqa: E731
-    else:
-        policy = make_policy(env, "explorer")
-    step = policy_step(env, policy)
+    try:
+        env, step, task, case = _baseline(args, progress)
+    except ValueError as err:
+        raise SystemExit(f"evaluate: {err}") from None
     reset = jax.jit(jax.vmap(env.reset))
     summaries, metrics, trace = [], [], []
     for i in range(args.seeds):
@@ -128,6 +116,43 @@ def run_baseline(args) -> dict:
         write_video(env, trace, args.out)
         out["video"] = args.out
     return out
+
+
+def _baseline(args, progress: bool):
+    """(env, jitted batched step (state, keys) -> (state, action), task, case) of
+    ``args.method``; ``ValueError`` for a bad task, case or run folder."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxbroncho.env import BronchoEnv, EnvConfig
+    from jaxbroncho.env.rollout import make_policy, policy_step, step_unfinished
+
+    if args.method == "dqnn":
+        from jaxbroncho.agents import dqn
+
+        meta = dqn.read_meta(args.run)
+        task, case = args.task or meta["task"], args.case or meta["case"]
+        env = dqn.make_env(case, task, meta["image_size"], meta["max_actions"],
+                           progress=progress)
+        net, params, _, _ = dqn.load(args.run, env.observation_size["pixels/frames"])
+
+        @jax.jit
+        def step(state, keys):  # greedy: the keys are not used
+            del keys
+            action = jnp.argmax(net.apply(params, state.obs["pixels/frames"]), axis=-1)
+            return step_unfinished(env, state, action), action
+
+        return env, step, task, case
+    task, case = args.task or "UL5", args.case or "default"
+    # The paper gives its baselines the convenience prior.
+    env = BronchoEnv(EnvConfig(case=case, task=task, prior=True), progress=progress)
+    if args.method == "aea":
+        from jaxbroncho.agents.baselines import aea_action
+
+        policy = lambda es, key: aea_action(env, es, key)  # noqa: E731
+    else:
+        policy = make_policy(env, "explorer")
+    return env, policy_step(env, policy), task, case
 
 
 def run_agent(args) -> dict:

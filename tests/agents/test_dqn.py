@@ -76,3 +76,14 @@ def test_bad_settings_and_missing_runs(tmp_path):
         dqn.DQNConfig(buffer=100, batch=500)
     with pytest.raises(ValueError, match="no DQNN run"):
         dqn.load(tmp_path, (3, SIZE, SIZE, 3))
+
+
+def test_evaluate_refuses_a_folder_without_a_dqnn_run(tmp_path):
+    from jaxbroncho import evaluate
+
+    with pytest.raises(SystemExit, match="needs a run folder"):
+        evaluate.main(["--method", "dqnn"])
+    with pytest.raises(SystemExit, match="holds no DQNN run"):
+        evaluate.main(["--method", "dqnn", str(tmp_path)])
+    with pytest.raises(SystemExit, match="takes no run folder"):
+        evaluate.main(["--method", "aea", str(tmp_path)])
