@@ -9,7 +9,7 @@ from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWr
 from jaxbroncho.airways import build_airway
 from jaxbroncho.env import EnvConfig
 from jaxbroncho.env.bronchoscopy import BronchoEnv
-from jaxbroncho.env.config import EXIT_NUMERICAL, EXIT_TIME, anatomy_configs
+from jaxbroncho.env.config import EXIT_ANGLE, EXIT_NUMERICAL, EXIT_TIME, anatomy_configs
 from jaxbroncho.env.tasks import target_branches
 
 
@@ -76,6 +76,77 @@ def test_time_limit_is_a_truncation(env, jitted, first_state):
         steps=jnp.int32(env.config.max_actions - 2)))
     s = jitted[1](one_before, jnp.int32(0))
     assert float(s.done) == 0.0 and float(s.info["truncation"]) == 0.0
+
+
+def test_terminal_exit_on_the_last_step_is_a_termination(env, jitted, first_state):
+    """An exit on the step that also reaches max_actions ends the episode as that exit,
+    a termination with its penalty, not as a truncation. The exit is made real: with the
+    current branch set to the LUL path's fourth (which points 2.2 rad from the trachea,
+    by the task table), the robot's angle to its branch passes angle_exit (1.9 rad)."""
+    t = env.tasks
+    d = np.asarray(t.ends[0] - t.starts[0], np.float64)
+    cos = d[3] @ d[0] / np.linalg.norm(d[3]) / np.linalg.norm(d[0])
+    assert np.arccos(cos) > env.config.angle_exit
+    es = first_state.pipeline_state
+    last = first_state.replace(pipeline_state=es.replace(
+        k=jnp.int32(3), steps=jnp.int32(env.config.max_actions - 1)))
+    s = jitted[1](last, jnp.int32(0))
+    assert int(s.pipeline_state.reason) == EXIT_ANGLE
+    assert float(s.done) == 1.0 and float(s.info["truncation"]) == 0.0
+    assert float(s.info["terms"]["r_b"]) == env.config.break_penalty
+    # The angle is the robot's (third-last node to tip) against the branch it is held to.
+    k = int(s.pipeline_state.k)
+    nodes = np.asarray(s.pipeline_state.robot.nodes, np.float64)
+    u = nodes[-1] - nodes[-3]
+    angle = np.arccos(u @ d[k] / np.linalg.norm(u) / np.linalg.norm(d[k]))
+    assert float(s.info["terms"]["angle"]) == pytest.approx(angle, rel=1e-3)
+
+
+def test_stiffness_factors_reach_the_step_by_hand(env, jitted, first_state):
+    """The step builds its robot from the state's stiffness factors (what reset's
+    stiffness_jitter draws). Hand value: from the straight start in free space the rod's
+    joints sit at their rest angles, so a sheath bend of 0.2 rad turns the tip by
+    0.2 * w * min(insertion, 3 cm) / 3 cm, where the endoscope inside the sheath's
+    bending section weights it by w = f_s EI_s / (f_s EI_s + f_e EI_e)."""
+    rc = env.robot_config
+    ei_s, ei_e = rc.sheath_E * rc.sheath_I, rc.endo_E * rc.endo_I
+    es = first_state.pipeline_state
+    entry = np.asarray(env.insertion(es.task)[1], np.float64)  # the clamp's direction
+    for f_s, f_e in ((1.0, 1.0), (0.5, 1.9)):
+        state = first_state.replace(pipeline_state=es.replace(
+            stiffness=jnp.array([f_s, f_e], jnp.float32)))
+        s = jitted[1](state, jnp.int32(2))  # sheath bend +0.2 rad in xOz
+        robot = s.pipeline_state.robot
+        assert float(jnp.max(robot.contact_force)) == 0.0  # free space
+        nodes = np.asarray(robot.nodes, np.float64)
+        u = nodes[-1] - nodes[-2]
+        turned = np.arccos(u @ entry / np.linalg.norm(u) / np.linalg.norm(entry))
+        w = f_s * ei_s / (f_s * ei_s + f_e * ei_e)
+        deployed = min(float(robot.actuation.insertion), rc.sheath_bend_length)
+        assert turned == pytest.approx(0.2 * w * deployed / rc.sheath_bend_length, rel=1e-3)
+
+
+def test_step_gradient_matches_finite_differences(env, jitted, first_state):
+    """d(tip x)/d(sheath bend) through a whole env.step (action, equilibrium solve, frame),
+    reverse mode, against central differences of the session's compiled step."""
+    es = first_state.pipeline_state
+    act = es.robot.actuation
+
+    def state_at(bend):
+        bends = jnp.stack([bend, jnp.float32(0.1)])
+        robot = es.robot.replace(actuation=act.replace(sheath_bend=bends))
+        return first_state.replace(pipeline_state=es.replace(robot=robot))
+
+    def tip_x(bend):
+        return env.step(state_at(bend), jnp.int32(0)).pipeline_state.robot.nodes[-1, 0]
+
+    bend, h = jnp.float32(0.3), jnp.float32(0.01)
+    g = float(jax.jit(jax.grad(tip_x))(bend))
+    ahead = jitted[1](state_at(bend + h), jnp.int32(0)).pipeline_state.robot.nodes[-1, 0]
+    behind = jitted[1](state_at(bend - h), jnp.int32(0)).pipeline_state.robot.nodes[-1, 0]
+    fd = float(ahead - behind) / (2 * float(h))
+    assert abs(g) > 1e-3  # the tip moves sideways with the bend: m/rad
+    assert g == pytest.approx(fd, rel=1e-2)
 
 
 def test_reset_without_jitter_is_one_fixed_start(env, jitted):

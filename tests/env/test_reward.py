@@ -70,6 +70,50 @@ def test_exits_and_success(kw, reason, bonus):
     assert float(r) == pytest.approx(base + bonus, rel=1e-5)
 
 
+NEAR_TARGET = (0, 0.005, -0.05)  # 5 mm from the tip: within the 7 mm success radius
+STEEP = (0, math.sin(2.0), -math.cos(2.0))  # 2.0 rad from the branch (exit at 1.9)
+
+
+@pytest.mark.parametrize(
+    "kw, reason",
+    [
+        # Reaching the target wins over every exit of the same step.
+        (dict(target=NEAR_TARGET, force=5.0, robot_dir=STEEP, dist=0.05), EXIT_SUCCESS),
+        # Then force, angle and distance, in that order.
+        (dict(force=5.0, robot_dir=STEEP, dist=0.05), EXIT_FORCE),
+        (dict(robot_dir=STEEP, dist=0.05), EXIT_ANGLE),
+        (dict(dist=0.05), EXIT_DISTANCE),
+    ],
+)
+def test_which_exit_wins_when_several_hold(kw, reason):
+    r, got, t = call(**kw)
+    assert int(got) == reason
+    # One exit, one penalty (or the goal reward), never both.
+    assert (float(t["r_b"]), float(t["r_g"])) == ((0.0, 10.0) if reason == EXIT_SUCCESS
+                                                  else (-20.0, 0.0))
+
+
+@pytest.mark.parametrize(
+    "inside, outside, reason",
+    [
+        # force_exit = 3 N; angle_exit = 1.9 rad; path_exit = 12 mm; success within 7 mm.
+        (dict(force=2.99), dict(force=3.01), EXIT_FORCE),
+        (dict(robot_dir=(0, math.sin(1.89), -math.cos(1.89))),
+         dict(robot_dir=(0, math.sin(1.91), -math.cos(1.91))), EXIT_ANGLE),
+        (dict(dist=0.0119), dict(dist=0.0121), EXIT_DISTANCE),
+    ],
+)
+def test_each_exit_threshold(inside, outside, reason):
+    assert int(call(**inside)[1]) == EXIT_NONE
+    assert int(call(**outside)[1]) == reason
+
+
+def test_success_radius_threshold():
+    tip = np.array([0, 0, -0.05])
+    assert int(call(target=tuple(tip + [0, 0.0069, 0]))[1]) == EXIT_SUCCESS
+    assert int(call(target=tuple(tip + [0, 0.0071, 0]))[1]) == EXIT_NONE
+
+
 def test_progress_term_is_weighted_and_reported():
     cfg = CFG.replace(w_progress=100.0)
     r0, _, t0 = call(cfg=cfg)
