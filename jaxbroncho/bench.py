@@ -2,8 +2,9 @@
 
 Each subcommand prints one JSON object as its last line with ``what``,
 ``batch``, ``seconds``, ``per_s`` (after compilation), ``compile_s`` and
-``devices`` (DESIGN.md). ``COMMANDS`` maps each subcommand to its layer's
-bench: ``jaxbroncho.physics.bench``, ``jaxbroncho.render.bench``,
+``devices`` (DESIGN.md; ``check_report`` refuses a report that lacks one).
+Without ``--json`` a table of the fields comes first. ``COMMANDS`` maps each
+subcommand to its layer's bench: ``jaxbroncho.physics.bench``, ``jaxbroncho.render.bench``,
 ``jaxbroncho.env.bench`` and ``jaxbroncho.agents.bench``; this module only
 parses the arguments and prints.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 
 def bench_physics(args) -> dict:
@@ -48,6 +50,41 @@ def bench_train(args) -> dict:
 
 COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env,
             "train": bench_train}
+
+# The fields every report carries (DESIGN.md), and those only the physics bench adds.
+CONTRACT = {"what": str, "batch": int, "seconds": float, "per_s": float, "compile_s": float,
+            "devices": list}
+PHYSICS_CONTRACT = {"peer": str, "peer_per_s": float, "ratio": float}
+
+
+def check_report(what: str, out: dict) -> dict:
+    """``out`` if it keeps the bench contract, else a ``ValueError`` naming the field.
+
+    Numbers must be finite (and ``seconds`` and ``per_s`` positive): a bench
+    that timed nothing must not print a rate.
+    """
+    want = dict(CONTRACT, **(PHYSICS_CONTRACT if what == "physics" else {}))
+    for name, kind in want.items():
+        if name not in out:
+            raise ValueError(f"bench {what!r}: the report has no {name!r} field")
+        value = out[name]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if kind is float:
+            ok = number and math.isfinite(value) and (value >= 0 if name == "compile_s"
+                                                      else value > 0)
+        else:
+            ok = isinstance(value, kind) and not isinstance(value, bool)
+        if not ok:
+            bound = ">= 0" if name == "compile_s" else "> 0"
+            raise ValueError(f"bench {what!r}: field {name!r} = {value!r} is not "
+                             + (f"a finite number {bound}" if kind is float else
+                                f"of type {kind.__name__}"))
+    if out["what"] != what or out["batch"] < 1 or not out["devices"]:
+        raise ValueError(f"bench {what!r}: 'what', 'batch' or 'devices' wrong in {out!r}")
+    if what == "physics" and not math.isclose(out["ratio"], out["per_s"] / out["peer_per_s"],
+                                              rel_tol=1e-6):
+        raise ValueError(f"bench 'physics': ratio {out['ratio']} != per_s / peer_per_s")
+    return out
 
 
 def _count(lo: int):
@@ -99,7 +136,7 @@ def main(argv=None):
         args.warmup = 20
     if args.rollout is None:
         args.rollout = 32
-    out = COMMANDS[args.what](args)
+    out = check_report(args.what, COMMANDS[args.what](args))
     if not args.json:
         for k, v in out.items():
             print(f"{k:20s} {v}")
