@@ -140,6 +140,27 @@ class BronchoEnv(Env):
         # The renderer's own compact copy of the SDF (cache-friendly, float16).
         self.field = render_grid_from_sdf(self.grid, layout="cells", progress=progress)
 
+    # The fixed data a step reads, which ``replace`` may swap.
+    DATA = ("tasks", "grid", "contact", "field")
+
+    def replace(self, **data) -> BronchoEnv:
+        """A shallow copy of this env with some of its fixed data replaced.
+
+        ``data``: any of ``tasks`` (a ``TaskTable``), ``grid`` (the SDF grid),
+        ``contact`` (the physics' wall field) and ``field`` (the renderer's),
+        of the same structure as the originals; nothing else is copied or
+        rebuilt. Inside a jitted function that takes, say, the task table as
+        an argument, ``env.replace(tasks=tasks)`` gives an env whose step reads
+        that table, so a moved path or target does not compile the step again.
+        """
+        bad = sorted(set(data) - set(self.DATA))
+        if bad:
+            raise ValueError(f"BronchoEnv.replace: {bad} are not fixed data; "
+                             f"replaceable: {self.DATA}")
+        copy = type(self).__new__(type(self))
+        copy.__dict__.update(self.__dict__, **data)
+        return copy
+
     # -- the Brax contract ---------------------------------------------------
     @property
     def observation_size(self):

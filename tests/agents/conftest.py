@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from jaxbroncho.agents import preset
@@ -7,7 +9,7 @@ from jaxbroncho.agents import preset
 def tiny_cfg():
     """The tiny preset on a generation-2 target, 4 PPO updates."""
     cfg = preset("tiny", task="LUL:2")
-    return cfg.replace(ppo=cfg.ppo.__class__(**{**cfg.ppo.__dict__, "total_env_steps": 128}))
+    return cfg.replace(ppo=dataclasses.replace(cfg.ppo, total_env_steps=128))
 
 
 @pytest.fixture(scope="session")

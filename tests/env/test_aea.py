@@ -34,13 +34,9 @@ def view(env):
     """``centreline_in_view`` and ``aea_action`` jitted once, the task table traced (so a
     moved path does not compile them again)."""
 
-    def on(tasks):
-        copy = type(env).__new__(type(env))
-        copy.__dict__.update(env.__dict__, tasks=tasks)
-        return copy
-
-    seen = jax.jit(lambda tasks, es: centreline_in_view(on(tasks), es, CFG))
-    act = jax.jit(lambda tasks, es: aea_action(on(tasks), es, jax.random.PRNGKey(0), CFG))
+    seen = jax.jit(lambda tasks, es: centreline_in_view(env.replace(tasks=tasks), es, CFG))
+    act = jax.jit(lambda tasks, es: aea_action(env.replace(tasks=tasks), es,
+                                               jax.random.PRNGKey(0), CFG))
     return seen, act
 
 

@@ -149,6 +149,15 @@ def test_step_gradient_matches_finite_differences(env, jitted, first_state):
     assert g == pytest.approx(fd, rel=1e-2)
 
 
+def test_replace_swaps_fixed_data_only(env):
+    moved = env.tasks.replace(target=env.tasks.target + 1e-3)
+    copy = env.replace(tasks=moved)
+    assert copy.tasks is moved and env.tasks is not moved  # the original is unchanged
+    assert copy.contact is env.contact and copy.field is env.field and copy.model is env.model
+    with pytest.raises(ValueError, match=r"\['model'\] are not fixed data"):
+        env.replace(model=env.model)
+
+
 def test_reset_without_jitter_is_one_fixed_start(env, jitted):
     """Zero jitter: any key starts the robot straight at its initial insertion
     (the jittered starts are checked in test_wrappers.py, on a batch of resets)."""

@@ -69,15 +69,13 @@ def _traced(cfg: ExplorerConfig) -> _Settings:
 
 
 def _on_tasks(env, tasks):
-    """A shallow copy of ``env`` with the task table ``tasks``."""
-    copy = type(env).__new__(type(env))
-    copy.__dict__.update(env.__dict__, tasks=tasks)
-    return copy
+    """``env`` with the task table ``tasks``."""
+    return env.replace(tasks=tasks)
 
 
 def _with_tasks(env, **fields):
-    """A shallow copy of ``env`` whose task table has ``fields`` replaced."""
-    return _on_tasks(env, env.tasks.replace(**fields))
+    """``env`` whose task table has ``fields`` replaced."""
+    return env.replace(tasks=env.tasks.replace(**fields))
 
 
 class _Explorers:
