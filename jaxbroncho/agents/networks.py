@@ -206,6 +206,14 @@ class Encoder(nn.Module):
             self.proprio = ProprioAE(self.cfg, self.proprio_size)
         if m == "both" and self.cfg.fusion == "cross_attention":
             self.fusion = CrossAttention(self.cfg)
+            # Stage II's own decoders of the fused state, started as copies of
+            # stage I's (``pretrain.seed_stage2``). Stage I's frozen decoders
+            # read two different latent spaces (r_image's and r_proprio's), so
+            # one fused vector cannot satisfy both: measured on LL5's data, the
+            # frozen image decoder reconstructed the fused state at an MSE of
+            # 0.053, worse than the mean image (0.034): the state held no view.
+            self.fused_image = FrameDecoder(self.cfg, self.image_size)
+            self.fused_proprio = ProprioAE(self.cfg, self.proprio_size)
 
     def features(self, frames, proprio):
         """(r_image (B, d) or None, image tokens or None, r_proprio (B, d) or None)."""
@@ -242,9 +250,10 @@ class Encoder(nn.Module):
         return img, prop
 
     def stage2(self, frames, proprio):
-        """Both reconstructions from the fused state (cross attention only), and the weights."""
+        """Both reconstructions from the fused state by stage II's decoders (cross
+        attention only), and the attention weights."""
         s, w = self.fuse(*self.features(frames, proprio))
-        return self.visual.decode(s), self.proprio.decode(s), w
+        return self.fused_image(s), self.fused_proprio.decode(s), w
 
 
 class MLP(nn.Module):

@@ -197,6 +197,7 @@ class Run:
                 p.epochs_stage1, p.batch, p.lr, jax.random.fold_in(self.key, 3), "stage I",
                 self.progress)
         if "2" in stages and pretrain.has_stage2(self.agent):
+            params = pretrain.seed_stage2(params)
             losses["stage2_before"] = pretrain.evaluate_loss(
                 self.agent, params, norm, data, pretrain.stage2_loss)
             params, losses["stage2"] = pretrain.fit(

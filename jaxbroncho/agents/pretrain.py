@@ -3,9 +3,13 @@
 Stage I (Eq. 6, 7): the visual model predicts I_{t+1} from I_{t-2..t} and the
 proprioceptive autoencoder reconstructs P_t, both on mean squared error.
 Stage II: with stage I frozen, the cross-attention fusion is trained so that
-the fused state still reconstructs both (through the frozen stage I
-decoders). Concat and sum have no parameters, and the single-modality
-ablations no fusion, so their stage II is empty.
+the fused state still reconstructs both. It reads them with stage II's own
+two decoders, started as copies of stage I's (``seed_stage2``) and trained
+with the fusion: stage I's decoders, frozen, read r_image's and r_proprio's
+latent spaces, which one fused vector cannot both be (their fused image
+reconstruction was worse than the mean image). Concat and sum have no
+parameters, and the single-modality ablations no fusion, so their stage II
+is empty.
 
 ``fit`` is one Adam loop over a ``Dataset`` with the parameters outside the
 trained group frozen (``optax.multi_transform``); one jitted step per run.
@@ -37,8 +41,20 @@ def stage1_trained(names) -> bool:
     return "encoder" in names and ("visual" in names or "proprio" in names)
 
 
+STAGE2_MODULES = ("fusion", "fused_image", "fused_proprio")
+
+
 def stage2_trained(names) -> bool:
-    return "encoder" in names and "fusion" in names
+    return "encoder" in names and any(m in names for m in STAGE2_MODULES)
+
+
+def seed_stage2(params):
+    """``params`` with stage II's decoders set to copies of stage I's (the image
+    decoder, and the proprioceptive autoencoder's decoder layers)."""
+    enc = dict(params["params"]["encoder"])
+    enc["fused_image"] = enc["visual"]["decoder"]
+    enc["fused_proprio"] = {k: v for k, v in enc["proprio"].items() if k.startswith("dec")}
+    return {**params, "params": {**params["params"], "encoder": enc}}
 
 
 def has_stage2(agent: Agent) -> bool:

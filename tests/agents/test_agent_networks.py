@@ -104,9 +104,19 @@ def test_stage1_and_stage2_losses_decrease_and_stage2_freezes_stage1():
     enc0, enc1 = params["params"]["encoder"], p1["params"]["encoder"]
     same = jax.tree.map(np.array_equal, enc0["fusion"], enc1["fusion"])
     assert all(jax.tree.leaves(same))
+    # Stage II starts its decoders as copies of stage I's: the same reconstruction of
+    # a vector as stage I's decoders give.
+    p1 = pretrain.seed_stage2(p1)
+    enc = p1["params"]["encoder"]
+    same = jax.tree.map(np.array_equal, enc["fused_image"], enc["visual"]["decoder"])
+    assert all(jax.tree.leaves(same))
+    assert set(enc["fused_proprio"]) == {k for k in enc["proprio"] if k.startswith("dec")}
     s2_before = pretrain.evaluate_loss(agent, p1, norm, data, pretrain.stage2_loss)
     p2, _ = pretrain.fit(agent, p1, norm, data, pretrain.stage2_loss, pretrain.stage2_trained,
                          15, 8, 3e-3, jax.random.PRNGKey(2), progress=False)
+    moved = jax.tree.map(np.array_equal, enc["fused_image"],
+                         p2["params"]["encoder"]["fused_image"])
+    assert not all(jax.tree.leaves(moved)), "stage II did not train its image decoder"
     s2_after = pretrain.evaluate_loss(agent, p2, norm, data, pretrain.stage2_loss)
     assert sum(s2_after.values()) < sum(s2_before.values())
     for part in ("visual", "proprio"):
