@@ -52,11 +52,12 @@ def use_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
-def make_env(cfg: TrainConfig, airway=None):
-    """The ``BronchoEnv`` of a config (the camera at ``cfg.image_size``)."""
+def make_env(cfg: TrainConfig, airway=None, progress: bool = True):
+    """The ``BronchoEnv`` of a config (the camera at ``cfg.image_size``); ``progress``:
+    bars while its airway and fields bake."""
     from jaxbroncho.env import BronchoEnv, EnvConfig
 
-    return BronchoEnv(EnvConfig(**cfg.env_settings()), airway=airway)
+    return BronchoEnv(EnvConfig(**cfg.env_settings()), airway=airway, progress=progress)
 
 
 def make_agent(cfg: TrainConfig) -> Agent:
@@ -152,7 +153,7 @@ class Run:
                  airway=None):
         self.cfg, self.logdir, self.progress = cfg, Path(logdir), progress
         self.logdir.mkdir(parents=True, exist_ok=True)
-        self.env = make_env(cfg, airway)
+        self.env = make_env(cfg, airway, progress)
         self.agent = make_agent(cfg)
         self.key = jax.random.PRNGKey(cfg.seed)
         self._compiled: dict = {}  # jitted reset and update, shared by ``at`` copies
@@ -269,6 +270,10 @@ class Run:
         mgr = ckpt.manager(self.logdir)
         if resume and mgr.latest_step() is not None:
             ts = ckpt.restore(mgr, mgr.latest_step(), ts)
+        # Committed to the device, as the update's own outputs are: leaves that are not
+        # (jnp.zeros, an optimiser's init, a restore) made the second update compile
+        # the whole program again (measured on the tiny preset: 199 s, then 164 s).
+        ts = jax.device_put(ts, jax.devices()[0])
         update = self._jit("update", lambda: make_update(
             self.agent, self.wrapper(), c, make_optimizer(c, params)))
         logger = Logger(self.logdir, resume)
