@@ -34,18 +34,24 @@ METHODS = ("agent", "aea", "explorer", "dqnn")
 def pooled(summaries: list[dict], metrics: list[dict]) -> dict:
     """The paper's Table I row over seeds: SR mean and std (percent) over the
     seeds' summaries; NA and TL over the successful trials of all seeds; F
-    max and F avg over all trials (N and 0.1 N)."""
+    max and F avg over all trials (N and 0.1 N); for the agent, the share of
+    each action taken (mean over the seeds)."""
     from jaxbroncho.env.rollout import summarise
 
     sr = np.array([100.0 * s["success_rate"] for s in summaries])
     allm = {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
     total = summarise(allm)
-    return {"sr": float(sr.mean()), "sr_std": float(sr.std()), "na": total["mean_actions"],
+    row = {"sr": float(sr.mean()), "sr_std": float(sr.std()), "na": total["mean_actions"],
             "tl": total["tl"], "f_max": total["f_max"], "f_avg": total["f_mean"],
             "f_max_01n": 10.0 * total["f_max"], "f_avg_01n": 10.0 * total["f_mean"],
             "generation_reached": total["generation_reached"], "exits": total["exits"],
             "trials": total["trials"], "seeds": len(summaries),
             "sr_per_seed": [float(v) for v in sr]}
+    if all("action_share" in s for s in summaries):  # the agent's: mean over the seeds
+        names = summaries[0]["action_share"]
+        row["action_share"] = {k: round(float(np.mean([s["action_share"][k] for s in summaries])),
+                                        4) for k in names}
+    return row
 
 
 def main(argv=None) -> None:

@@ -163,7 +163,8 @@ def run(args) -> dict:
                    eval_success_rate_sampled=sampled["success_rate"],
                    na=greedy["mean_actions"], tl=greedy["tl"], f_max=greedy["f_max"],
                    f_mean=greedy["f_mean"], generation_reached=greedy["generation_reached"],
-                   exits=greedy["exits"], trials=greedy["trials"], eval_sampled=sampled)
+                   exits=greedy["exits"], trials=greedy["trials"],
+                   action_share=greedy["action_share"], eval_sampled=sampled)
         if args.out:
             from jaxbroncho.env.video import write_video
 

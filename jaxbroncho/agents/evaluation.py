@@ -17,6 +17,7 @@ from jaxbroncho.agents.data import Normaliser
 from jaxbroncho.agents.networks import Agent
 from jaxbroncho.agents.ppo import policy_apply
 from jaxbroncho.env.rollout import reset_keys, run_episodes, step_unfinished, summarise
+from jaxbroncho.physics.config import ACTION_NAMES
 
 
 def make_step(env, agent: Agent):
@@ -50,7 +51,8 @@ class Evaluator:
         """Run ``trials`` episodes; returns (summary dict, per-trial metrics, trace of trial 0).
 
         The summary has ``success_rate``, ``mean_actions`` (NA), ``tl``,
-        ``f_max``, ``f_mean`` (N), ``generation_reached``, ``exits`` and ``trials``.
+        ``f_max``, ``f_mean`` (N), ``generation_reached``, ``exits``, ``trials``
+        and ``action_share`` (which actions the policy took, ``action_share``).
         """
         if trials < 1:
             raise ValueError(f"trials = {trials}: evaluate at least one episode")
@@ -66,7 +68,16 @@ class Evaluator:
                                     progress=progress,
                                     desc="eval greedy" if greedy else "eval sampled")
         metrics = {k: np.array(v) for k, v in state.metrics.items()}
-        return summarise(metrics), metrics, trace
+        return dict(summarise(metrics), action_share=action_share(log)), metrics, trace
+
+
+def action_share(log: np.ndarray) -> dict:
+    """{action name: fraction of all the actions taken} from an action log (trials,
+    max_actions) int, -1 where no action was taken (rounded to 4 digits)."""
+    taken = log[log >= 0]
+    counts = np.bincount(taken, minlength=len(ACTION_NAMES))
+    total = max(int(counts.sum()), 1)
+    return {name: round(int(c) / total, 4) for name, c in zip(ACTION_NAMES, counts, strict=True)}
 
 
 def evaluate(env, agent: Agent, params, norm: Normaliser, trials: int, greedy: bool = True,

@@ -48,6 +48,8 @@ def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
     assert not all(np.array_equal(a, b) for a, b in
                    zip(jax.tree.leaves(params), leaves_a, strict=True)), "PPO changed nothing"
     assert np.array_equal(straight.key, resumed.key)
+    # One compiled update for the fresh, the split and the resumed runs.
+    assert tiny_run._compiled["update"]._cache_size() == 1
     # The checkpoint round trip: config and latest step.
     cfg, step = ckpt.saved_config(tmp_path / "split")
     assert cfg == tiny_run.cfg and step == 4
@@ -76,6 +78,17 @@ def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run):
     assert {"mean_actions", "tl", "f_max", "f_mean", "exits"} <= set(s1)
     assert np.all(m1["episode/actions"] <= tiny_run.cfg.max_actions)
     assert sum(s1["exits"].values()) == 3 and "running" not in s1["exits"]
+    # The action shares count every step taken, so they sum to one over the 12.
+    share = s3["action_share"]
+    assert len(share) == 12 and sum(share.values()) == pytest.approx(1.0, abs=1e-3)
+    assert share["sheath_insert"] >= 0 and max(share.values()) < 1.0  # sampled: mixed
+    # By hand: a log of actions 0, 0, 6 and padding.
+    from jaxbroncho.agents.evaluation import action_share
+
+    hand = action_share(np.array([[0, 0, -1], [6, -1, -1]]))
+    assert hand["sheath_insert"] == pytest.approx(2 / 3, abs=1e-4)
+    assert hand["endo_extend"] == pytest.approx(1 / 3, abs=1e-4)
+    assert sum(v for k, v in hand.items() if k not in ("sheath_insert", "endo_extend")) == 0
 
 
 @pytest.mark.parametrize("argv,match", [
