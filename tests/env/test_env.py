@@ -201,8 +201,29 @@ def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
     assert float(out.done) == 1.0
     assert int(out.pipeline_state.reason) == EXIT_NUMERICAL
     assert float(out.info["truncation"]) == 1.0
-    assert np.isfinite(float(out.reward))
+    assert float(out.reward) == 0.0  # no fault of the policy: no reward, no penalty
     assert np.all(np.isfinite(np.asarray(out.obs["proprio"])))
+
+
+def test_prior_through_step(env, jitted, first_state):
+    """With prior=True, step moves the tube the prior allows: before generation 3 an
+    endoscope bend moves the robot exactly as the sheath's same bend does without the
+    prior, and from generation 3 a sheath insertion as an endoscope extension."""
+    prior_env = BronchoEnv(env.config.replace(prior=True), airway=env.airway,
+                           robot=env.robot_config, camera=env.camera, progress=False)
+    step_prior = jax.jit(prior_env.step)
+    s0 = first_state
+    deep = s0.replace(pipeline_state=s0.pipeline_state.replace(k=jnp.int32(3)))
+    for state, asked, allowed in ((s0, 8, 2), (deep, 0, 6)):
+        got = step_prior(state, jnp.int32(asked)).pipeline_state
+        want = jitted[1](state, jnp.int32(allowed)).pipeline_state
+        # The same solve (to float rounding of a separately compiled program): within 1 um.
+        np.testing.assert_allclose(np.asarray(got.robot.nodes), np.asarray(want.robot.nodes),
+                                   rtol=0, atol=1e-6)
+        assert int(got.last_action) == allowed
+        # Without the prior the asked action moves the robot otherwise.
+        plain = jitted[1](state, jnp.int32(asked)).pipeline_state
+        assert np.abs(np.asarray(plain.robot.nodes) - np.asarray(want.robot.nodes)).max() > 1e-4
 
 
 def test_prior_maps_actions_to_the_allowed_tube(env, first_state):
