@@ -67,15 +67,15 @@ def check_report(what: str, out: dict) -> dict:
     for name, kind in want.items():
         if name not in out:
             raise ValueError(f"bench {what!r}: the report has no {name!r} field")
-        value = out[name]
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if kind is float:
-            ok = number and math.isfinite(value) and (value >= 0 if name == "compile_s"
-                                                      else value > 0)
+        value, bound = out[name], ">= 0" if name == "compile_s" else "> 0"
+        if isinstance(value, bool):  # a bool is an int to Python, never a count or a rate
+            ok = False
+        elif kind is float:
+            ok = isinstance(value, (int, float)) and math.isfinite(value) and (
+                value >= 0 if name == "compile_s" else value > 0)
         else:
-            ok = isinstance(value, kind) and not isinstance(value, bool)
+            ok = isinstance(value, kind)
         if not ok:
-            bound = ">= 0" if name == "compile_s" else "> 0"
             raise ValueError(f"bench {what!r}: field {name!r} = {value!r} is not "
                              + (f"a finite number {bound}" if kind is float else
                                 f"of type {kind.__name__}"))

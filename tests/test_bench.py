@@ -26,8 +26,7 @@ def test_bad_arguments_are_refused_with_their_name(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def _report(kind="render", /, **changes):
-    what = kind
+def _report(what="render", /, **changes):  # positional-only: ``what=`` is a change
     out = {"what": what, "batch": 4, "seconds": 0.5, "per_s": 8.0, "compile_s": 3.0,
            "devices": ["cpu:0"], "extra": "kept"}
     if what == "physics":

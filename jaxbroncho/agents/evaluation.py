@@ -52,7 +52,7 @@ class Evaluator:
 
         The summary has ``success_rate``, ``mean_actions`` (NA), ``tl``,
         ``f_max``, ``f_mean`` (N), ``generation_reached``, ``exits``, ``trials``
-        and ``action_share`` (which actions the policy took, ``action_share``).
+        and ``action_share`` (the fraction of steps on which it took each action).
         """
         if trials < 1:
             raise ValueError(f"trials = {trials}: evaluate at least one episode")

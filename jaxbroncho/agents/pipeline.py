@@ -73,6 +73,15 @@ def init_params(agent: Agent, cfg: TrainConfig, key):
     return jax.jit(lambda k: agent.init(k, frames, proprio, method=Agent.initialise))(key)
 
 
+def _committed(ts: TrainState) -> TrainState:
+    """``ts`` committed to the device, as the PPO update's own outputs are. Leaves that
+    are not (``jnp.zeros``, an optimiser's init, a restore) differ from them in
+    sharding, and made the second update compile the whole program again (tiny
+    preset: 199 s, then 164 s); every caller of the update (training, the bench)
+    starts from ``init_train_state``."""
+    return jax.device_put(ts, jax.devices()[0])
+
+
 def _all_finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree)
                if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating))
@@ -242,10 +251,11 @@ class Run:
         k_env, k_run = jax.random.split(jax.random.fold_in(self.key, 5))
         reset = self._jit("reset", lambda: self.wrapper().reset)
         env_state = reset(jax.random.split(k_env, c.num_envs))
-        return TrainState(params=params, opt_state=tx.init(params), env_state=env_state,
-                          norm=norm, key=k_run, update=jnp.zeros((), jnp.int32),
-                          env_steps=jnp.zeros((), jnp.int32),
-                          ep_return=jnp.zeros(c.num_envs, jnp.float32))
+        ts = TrainState(params=params, opt_state=tx.init(params), env_state=env_state,
+                        norm=norm, key=k_run, update=jnp.zeros((), jnp.int32),
+                        env_steps=jnp.zeros((), jnp.int32),
+                        ep_return=jnp.zeros(c.num_envs, jnp.float32))
+        return _committed(ts)
 
     def load_agent(self, step: int | None = None):
         """(params, normaliser, env steps) of checkpoint ``step`` (default the latest)."""
@@ -269,11 +279,7 @@ class Run:
         ts = self.init_train_state(params, norm)
         mgr = ckpt.manager(self.logdir)
         if resume and mgr.latest_step() is not None:
-            ts = ckpt.restore(mgr, mgr.latest_step(), ts)
-        # Committed to the device, as the update's own outputs are: leaves that are not
-        # (jnp.zeros, an optimiser's init, a restore) made the second update compile
-        # the whole program again (measured on the tiny preset: 199 s, then 164 s).
-        ts = jax.device_put(ts, jax.devices()[0])
+            ts = _committed(ckpt.restore(mgr, mgr.latest_step(), ts))
         update = self._jit("update", lambda: make_update(
             self.agent, self.wrapper(), c, make_optimizer(c, params)))
         logger = Logger(self.logdir, resume)

@@ -68,11 +68,6 @@ def _traced(cfg: ExplorerConfig) -> _Settings:
     return _Settings(*dataclasses.astuple(cfg))
 
 
-def _on_tasks(env, tasks):
-    """``env`` with the task table ``tasks``."""
-    return env.replace(tasks=tasks)
-
-
 def _with_tasks(env, **fields):
     """``env`` whose task table has ``fields`` replaced."""
     return env.replace(tasks=env.tasks.replace(**fields))
@@ -86,11 +81,11 @@ class _Explorers:
     def __init__(self, env):
         self.env = env
         self._heuristic = jax.jit(
-            lambda tasks, es, key, cfg: explorer_action(_on_tasks(env, tasks), es, key, cfg))
+            lambda tasks, es, key, cfg: explorer_action(env.replace(tasks=tasks), es, key, cfg))
         self._scores = jax.jit(
-            lambda tasks, es, cfg: lookahead_scores(_on_tasks(env, tasks), es, cfg))
+            lambda tasks, es, cfg: lookahead_scores(env.replace(tasks=tasks), es, cfg))
         self._lookahead = jax.jit(
-            lambda tasks, es, key, cfg: lookahead_action(_on_tasks(env, tasks), es, key, cfg))
+            lambda tasks, es, key, cfg: lookahead_action(env.replace(tasks=tasks), es, key, cfg))
 
     def _tasks(self, env):
         # Only the task table may differ: the rest is the compiled programs' own env.
