@@ -5,7 +5,7 @@ Pipeline of one step (``step``): ``apply_action`` -> ``solve``. Everything is
 pure, for one robot, differentiable (implicitly through the equilibrium).
 """
 
-from jaxbroncho.physics.actuation import Actuation, check_action
+from jaxbroncho.physics.actuation import Actuation, action_moves, check_action
 from jaxbroncho.physics.config import (
     ACTION_NAMES,
     NUM_ACTIONS,
@@ -32,6 +32,7 @@ __all__ = [
     "ACTION_NAMES",
     "NUM_ACTIONS",
     "Actuation",
+    "action_moves",
     "ContactField",
     "RobotConfig",
     "RobotModel",

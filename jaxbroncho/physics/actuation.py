@@ -82,6 +82,24 @@ def action_delta(model: RobotModel, action: jax.Array, dtype=jnp.float32) -> jax
     return jnp.zeros(6, dtype).at[slot].set(sign * size)
 
 
+def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25) -> jax.Array:
+    """(12,) bool: which actions still move the actuation from ``act``.
+
+    An action at a limit is clipped to a no-op (``clip_actuation``): the
+    insertion at ``insertion_max``, a bend on its total-angle disc pushed
+    outwards. An action counts as moving when the clipped change is at least
+    ``min_fraction`` of its step (in its own unit, m or rad), so an action that
+    would gain a sliver before the limit counts as spent too. Nothing here sees
+    contact: an insertion that stalls against the wall still counts as moving.
+    """
+    v = act.vector
+    deltas = jax.vmap(lambda a: action_delta(model, a, v.dtype))(jnp.arange(NUM_ACTIONS))
+    moved = jax.vmap(lambda d: clip_actuation(model, Actuation.from_vector(v + d))[0].vector - v)(
+        deltas)
+    step = jnp.sqrt(jnp.sum(deltas**2, -1))
+    return jnp.sqrt(jnp.sum(moved**2, -1)) >= min_fraction * step
+
+
 def check_action(action) -> None:
     """Raise ``ValueError`` for a concrete action index outside [0, 12)."""
     if isinstance(action, jax.core.Tracer):

@@ -10,6 +10,7 @@ from jaxbroncho.physics import (
     ACTION_NAMES,
     Actuation,
     RobotConfig,
+    action_moves,
     apply_action,
     apply_actuation,
     backbone,
@@ -87,6 +88,41 @@ def test_action_order_and_limits():
     s3 = jax.jit(apply_action)(model, s.replace(actuation=_act(TINY.insertion_min, [0, 0], 0.01,
                                                                 [0, 0])), 1)
     assert bool(s3.clipped)
+
+
+def test_action_moves_marks_the_actions_spent_at_a_limit():
+    """``action_moves`` by hand at three actuations, and cross-checked with what
+    ``apply_action`` does: an action is spent exactly when it moves the
+    actuation by less than a quarter of its step."""
+    model = make_model(TINY)
+    v0 = np.asarray(model.act_init, np.float32)
+
+    def moves(v):
+        return np.asarray(action_moves(model, Actuation.from_vector(jnp.asarray(v))))
+
+    assert moves(v0).all()  # the start is inside every limit
+    # Fully inserted, the endoscope fully retracted: insert (0) and retract (7) spent.
+    v = v0.copy()
+    v[0], v[3] = TINY.insertion_max, TINY.extension_min
+    assert np.flatnonzero(~moves(v)).tolist() == [0, 7]
+    # Less than a quarter step below the maximum is spent; half a step is not.
+    v[3] = v0[3]
+    v[0] = TINY.insertion_max - 0.2 * TINY.step_translation
+    assert not moves(v)[0]
+    v[0] = TINY.insertion_max - 0.5 * TINY.step_translation
+    assert moves(v)[0]
+    # Sheath bent to its disc's edge along +x: bending on in +x (2) is spent, back (3)
+    # and across (4, 5: the bend turns along the edge) are not.
+    v = v0.copy()
+    v[1] = TINY.sheath_bend_max
+    m = moves(v)
+    assert not m[2] and m[3] and m[4] and m[5]
+    s = jax.jit(init_state)(model, free_space_grid(), ENTRY, DOWN)  # as in the test above
+    s = s.replace(actuation=Actuation.from_vector(jnp.asarray(v)))
+    for a in range(12):
+        moved = np.abs(np.asarray(apply_action(model, s, a).actuation.vector) - v)
+        step = TINY.step_translation if a % 6 < 2 else TINY.step_bend
+        assert (np.linalg.norm(moved) >= 0.25 * step) == m[a], a
 
 
 def test_tip_pose_backbone_and_bend_direction():
