@@ -39,11 +39,25 @@ def parse(argv=None):
     ap.add_argument("--fusion", choices=FUSIONS, default=None)
     ap.add_argument("--modality", choices=MODALITIES, default=None,
                     help="both, vision (w/o P) or proprio (w/o V)")
-    ap.add_argument("--freeze-encoder", action="store_true",
-                    help="train the actor and critic only (the transfer mode)")
+    tune = ap.add_mutually_exclusive_group()
+    tune.add_argument("--freeze-encoder", action="store_true",
+                      help="train the actor and critic only (the transfer mode; the small "
+                           "preset's default)")
+    tune.add_argument("--fine-tune-encoder", action="store_true",
+                      help="let the RL gradients fine-tune the encoder (the paper's stage "
+                           "III; the paper preset's default)")
+    ap.add_argument("--no-action-mask", action="store_true",
+                    help="let the policy take actions spent at a limit (clipped no-ops), "
+                         "as the paper's agent may")
+    ap.add_argument("--restart-share", type=float, default=None,
+                    help="share of the envs restarted at each update from the deepest "
+                         "running episodes (a curriculum; 0 = off)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
+    ap.add_argument("--w-stall", type=float, default=None,
+                    help="cost of a step whose actuators stalled on the wall (default 0.3; "
+                         "0 is the paper's reward)")
     ap.add_argument("--w-distance", type=float, default=None,
                     help="weight of the paper's r_d = -|tip - g_k|, 1/m (default 0)")
     ap.add_argument("--max-actions", type=int, default=None, help="episode limit")
@@ -73,12 +87,20 @@ def build_config(args):
         ppo["num_envs"] = args.envs
     if args.freeze_encoder:
         ppo["freeze_encoder"] = True
+    if args.fine_tune_encoder:
+        ppo["freeze_encoder"] = False
+    if args.no_action_mask:
+        ppo["mask_actions"] = False
+    if args.restart_share is not None:
+        ppo["restart_share"] = args.restart_share
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:
         top["max_actions"] = args.max_actions
     if args.w_progress is not None:
         top["w_progress"] = args.w_progress
+    if args.w_stall is not None:
+        top["w_stall"] = args.w_stall
     if args.w_distance is not None:
         top["w_distance"] = args.w_distance
     if args.trials is not None:

@@ -118,11 +118,21 @@ class PPOConfig:
     freeze_encoder: train the actor and critic only (the paper's transfer mode).
     max_grad_norm: global gradient-norm clip.
     hidden, layers: actor and critic MLPs (the paper: 5 x 256, Tanh, Kaiming).
+    mask_actions: the policy leaves out the actions the observation marks as
+      spent at a limit (probability 0; ``env`` obs ``action_mask``), a
+      deviation from the paper, which does not say. Without it the LL5 policy
+      spent 98% of its greedy steps on two saturated actions, clipped no-ops
+      (docs/agents.md).
+    restart_share: the share of the environments whose running episodes are
+      cut before each rollout and restarted from copies of the deepest running
+      episodes' states (``CachedAutoReset.restart_deepest``; a curriculum, a
+      deviation from the paper; 0 = off). Evaluation always starts from
+      resets, and the training success rate counts episodes from resets only.
     """
 
-    num_envs: int = 32
+    num_envs: int = 256
     rollout_steps: int = 32
-    total_env_steps: int = 200_000
+    total_env_steps: int = 1_000_000
     epochs: int = 4
     minibatches: int = 4
     gamma: float = 0.99
@@ -136,6 +146,8 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hidden: int = 256
     layers: int = 5
+    mask_actions: bool = True
+    restart_share: float = 0.125
 
     def __post_init__(self):
         c = "PPOConfig"
@@ -155,9 +167,11 @@ class PPOConfig:
         _check(c, "c2", self.c2, 0.0, 100.0)
         _check(c, "lr", self.lr, 1e-8, 1.0)
         _check(c, "encoder_lr", self.encoder_lr, 0.0, 1.0)
-        if not isinstance(self.freeze_encoder, bool):
-            raise ValueError(f"{c}.freeze_encoder must be a bool, got {self.freeze_encoder!r}")
+        for name in ("freeze_encoder", "mask_actions"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{c}.{name} must be a bool, got {getattr(self, name)!r}")
         _check(c, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
+        _check(c, "restart_share", self.restart_share, 0.0, 1.0)
         _check(c, "hidden", self.hidden, 1, 65_536, int)
         _check(c, "layers", self.layers, 1, 64, int)
 
@@ -188,7 +202,11 @@ class TrainConfig:
       entering a branch costs reward and waiting above a carina is what PPO
       learned (0% on UL5 after 235k steps, docs/agents.md); at the env's
       10 / m it also makes an early exit (-20 once) cheaper than staying.
-      ``w_progress=0, w_distance=1`` is the paper's form.
+      ``w_progress=0, w_distance=1`` is the paper's form. w_stall (0.3: one
+      insertion step's progress) charges a step whose actuators stalled on the
+      wall: they stall at 2 N, under the 3 N force exit, so the paper's force
+      threshold never ends a push, and the greedy LL5 policy pushed into a
+      wall until the action limit (docs/agents.md); 0 is the paper's form.
     reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
       jitter fields at their defaults) in training and evaluation.
     log_every: updates between logged scalars and checkpoints.
@@ -204,6 +222,7 @@ class TrainConfig:
     w_distance: float = 0.0
     w_angle: float = 0.1
     w_progress: float = 100.0
+    w_stall: float = 0.3
     seed: int = 0
     log_every: int = 5
     encoder: EncoderConfig = EncoderConfig()
@@ -234,7 +253,7 @@ class TrainConfig:
         return dict(case=self.case, task=self.task, image_size=self.image_size,
                     n_backbone=self.n_backbone, max_actions=self.max_actions,
                     w_distance=self.w_distance, w_angle=self.w_angle,
-                    w_progress=self.w_progress)
+                    w_progress=self.w_progress, w_stall=self.w_stall)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -243,7 +262,9 @@ class TrainConfig:
 def preset(name: str, **changes) -> TrainConfig:
     """The named preset with ``changes`` applied (``ValueError`` for an unknown name)."""
     if name == "small":
-        cfg = TrainConfig()
+        # The encoder frozen in stage III: fine-tuning it through the CNN made an
+        # update 2.5x slower on two cores (docs/agents.md), more than the budget.
+        cfg = TrainConfig(ppo=PPOConfig(freeze_encoder=True))
     elif name == "paper":
         cfg = TrainConfig(
             preset="paper", image_size=128, eval_trials=80,
@@ -277,6 +298,9 @@ def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     # Runs saved before the progress term trained on the paper's reward alone.
     d.setdefault("w_progress", 0.0)
+    d.setdefault("w_stall", 0.0)  # and before the stall cost without it
+    # ... and before the action mask without it.
+    d["ppo"] = {"mask_actions": False, **d["ppo"]}
     return TrainConfig(
         **{k: v for k, v in d.items() if k not in ("encoder", "pretrain", "ppo")},
         encoder=EncoderConfig(**tup(d["encoder"])),

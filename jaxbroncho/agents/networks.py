@@ -283,6 +283,9 @@ class Agent(nn.Module):
     proprio_size: int
     hidden: int = 256
     layers: int = 5
+    # Leave out the actions the observation's ``action_mask`` marks as spent
+    # (``ppo.policy_apply``); read by the PPO functions, not by ``heads``.
+    mask_actions: bool = False
 
     def setup(self):
         self.encoder = Encoder(self.cfg, self.image_size, self.proprio_size)

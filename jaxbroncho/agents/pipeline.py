@@ -62,7 +62,7 @@ def make_env(cfg: TrainConfig, airway=None, progress: bool = True):
 
 def make_agent(cfg: TrainConfig) -> Agent:
     return Agent(cfg.encoder, cfg.image_size, 3 * cfg.n_backbone, hidden=cfg.ppo.hidden,
-                 layers=cfg.ppo.layers)
+                 layers=cfg.ppo.layers, mask_actions=cfg.ppo.mask_actions)
 
 
 def init_params(agent: Agent, cfg: TrainConfig, key):
@@ -289,7 +289,7 @@ class Run:
         bar = tqdm(total=total, initial=start, desc="stage III PPO", disable=not self.progress,
                    unit="update")
         window = {"episodes": 0.0, "success": 0.0, "return_sum": 0.0, "length_sum": 0.0,
-                  "generation_sum": 0.0}
+                  "generation_sum": 0.0, "restart_episodes": 0.0, "restart_success": 0.0}
         t0 = time.perf_counter()
         for u in range(start, stop):
             ts, m = update(ts)
@@ -314,6 +314,10 @@ class Run:
                        "train/return": window["return_sum"] / n if n else None,
                        "train/episode_length": window["length_sum"] / n if n else None,
                        "train/branch_reached": window["generation_sum"] / n if n else None,
+                       "train/restart_episodes": window["restart_episodes"],
+                       "train/restart_success_rate":
+                           window["restart_success"] / window["restart_episodes"]
+                           if window["restart_episodes"] else None,
                        "rollout/reward": float(m["rollout/reward"]),
                        **{k: float(v) for k, v in m.items() if k.startswith("loss/")},
                        "grad_norm": float(m["grad_norm"])}

@@ -65,9 +65,29 @@ def make_optimizer(cfg: PPOConfig, params) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), groups)
 
 
+# The logit of a masked action: its probability underflows to exactly 0, and
+# 0 * log p stays finite in the entropy (-inf would give NaN).
+MASKED_LOGIT = -1e9
+
+
+def action_mask(agent: Agent, obs: dict):
+    """(B, 12) bool of the actions the policy may take, or None for all: the
+    observation's ``action_mask`` (actions not spent at a limit) when the
+    agent masks (``Agent.mask_actions``) and the env gives one."""
+    return obs["action_mask"] if agent.mask_actions and "action_mask" in obs else None
+
+
+def masked(logits, mask):
+    """``logits`` (B, 12) with the actions where ``mask`` (B, 12) is False at
+    ``MASKED_LOGIT`` (probability 0); unchanged for ``mask=None``."""
+    return logits if mask is None else jnp.where(mask, logits, MASKED_LOGIT)
+
+
 def policy_apply(agent: Agent, params, norm: Normaliser, obs: dict):
-    """(logits (B, 12), value (B,)) of a batched observation dict."""
-    return heads_apply(agent, params, encode_apply(agent, params, norm, obs))
+    """(logits (B, 12), value (B,)) of a batched observation dict; the logits
+    of masked actions (``action_mask``) at ``MASKED_LOGIT``."""
+    logits, value = heads_apply(agent, params, encode_apply(agent, params, norm, obs))
+    return masked(logits, action_mask(agent, obs)), value
 
 
 def encode_apply(agent: Agent, params, norm: Normaliser, obs: dict):
@@ -112,11 +132,13 @@ def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig
     """The PPO loss of one minibatch; (() loss, parts dict).
 
     batch: obs (dict of (M, ...)) or, for a frozen encoder, state (M, state_size)
-    (the rollout's encoded states), action (M,) int, logp (M,) old log-probs,
-    adv (M,) raw advantages, target (M,) value targets.
+    (the rollout's encoded states) and, if the agent masks, mask (M, 12) bool;
+    action (M,) int, logp (M,) old log-probs, adv (M,) raw advantages, target
+    (M,) value targets.
     """
     if "state" in batch:  # a frozen encoder's states, stored by the rollout
         logits, value = heads_apply(agent, params, batch["state"])
+        logits = masked(logits, batch.get("mask"))
     else:
         logits, value = policy_apply(agent, params, norm, batch["obs"])
     logp_all = jax.nn.log_softmax(logits)
@@ -139,12 +161,14 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     """The pure update function: refresh the resets, roll out, GAE, SGD.
 
     ``wrapper`` is the batched auto-reset env (``env.wrappers.CachedAutoReset``:
-    ``step(state, action (B,))`` and ``refresh(state, key)``).
+    ``step(state, action (B,))``, ``refresh(state, key)`` and, with
+    ``cfg.restart_share``, ``restart_deepest(state, key, count)``).
     Returns ``update(ts) -> (ts, metrics)`` with per-update scalars: the
     mean loss parts, ``rollout/reward`` (mean per step), and over the episodes
-    that ended in this rollout ``episodes``, ``success`` (count),
+    from a reset that ended in this rollout ``episodes``, ``success`` (count),
     ``return_sum``, ``length_sum`` and ``generation_sum`` (the path branch
-    reached; so that means can be pooled).
+    reached; so that means can be pooled); over the restarted ones
+    ``restart_episodes`` and ``restart_success``.
     """
     T, B = cfg.rollout_steps, cfg.num_envs
     n_mb = cfg.minibatches
@@ -152,12 +176,15 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     # them (B x state_size floats a step, not the frames) and the SGD runs
     # the actor and critic alone, with no CNN forward or backward.
     frozen = cfg.encoder_frozen
+    restarts = round(cfg.restart_share * B)
 
     def rollout_step(carry, _):
         params, norm, es, key, ep_ret = carry
         key, k_act = jax.random.split(key)
         s = encode_apply(agent, params, norm, es.obs)
         logits, value = heads_apply(agent, params, s)
+        mask = action_mask(agent, es.obs)
+        logits = masked(logits, mask)
         action = jax.random.categorical(k_act, logits)
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], axis=1)[:, 0]
         nxt = wrapper.step(es, action)
@@ -169,17 +196,25 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
             lambda: jnp.zeros_like(value))
         ep_ret = ep_ret + nxt.reward
         fm = nxt.info["final_metrics"]
+        # Episodes from a reset; those restarted deep in the airway by the
+        # curriculum (``restart_share``) are counted apart, as they had a head start.
+        restarted = done * fm.get("episode/restarted", jnp.zeros_like(done))
+        fresh = done - restarted
         stats = {
-            "episodes": jnp.sum(done),
-            "success": jnp.sum(done * fm["episode/success"]),
-            "return_sum": jnp.sum(done * ep_ret),
-            "length_sum": jnp.sum(done * fm["episode/actions"]),
+            "episodes": jnp.sum(fresh),
+            "success": jnp.sum(fresh * fm["episode/success"]),
+            "return_sum": jnp.sum(fresh * ep_ret),
+            "length_sum": jnp.sum(fresh * fm["episode/actions"]),
             # The deepest path branch reached (0 where an env has no such metric).
-            "generation_sum": jnp.sum(done * fm.get("episode/generation", jnp.zeros_like(done))),
+            "generation_sum": jnp.sum(fresh * fm.get("episode/generation", jnp.zeros_like(done))),
+            "restart_episodes": jnp.sum(restarted),
+            "restart_success": jnp.sum(restarted * fm["episode/success"]),
             "reward": jnp.mean(nxt.reward),
         }
         ep_ret = jnp.where(done > 0, 0.0, ep_ret)
         tr = {"state": s} if frozen else {"obs": es.obs}
+        if frozen and mask is not None:
+            tr["mask"] = mask
         tr.update({"action": action, "logp": logp, "value": value,
                    "reward": nxt.reward, "done": done, "trunc": trunc, "v_final": v_final})
         return (params, norm, nxt, key, ep_ret), (tr, stats)
@@ -214,13 +249,17 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     def update(ts: TrainState):
         key, k_refresh, k_roll, k_sgd = jax.random.split(ts.key, 4)
         es = wrapper.refresh(ts.env_state, k_refresh)
-        carry = (ts.params, ts.norm, es, k_roll, ts.ep_return)
+        ep_return = ts.ep_return
+        if restarts:  # the cut episodes' returns are not counted
+            es, cut = wrapper.restart_deepest(es, jax.random.fold_in(k_refresh, 1), restarts)
+            ep_return = jnp.where(cut, 0.0, ep_return)
+        carry = (ts.params, ts.norm, es, k_roll, ep_return)
         (_, _, es, _, ep_ret), (tr, stats) = jax.lax.scan(rollout_step, carry, None, length=T)
         last_value = policy_apply(agent, ts.params, ts.norm, es.obs)[1]
         adv, target = gae(tr["reward"], tr["value"], tr["done"], tr["trunc"], tr["v_final"],
                           last_value, cfg.gamma, cfg.gae_lambda)
         data = {"action": tr["action"], "logp": tr["logp"], "adv": adv, "target": target}
-        data.update({k: tr[k] for k in ("state", "obs") if k in tr})
+        data.update({k: tr[k] for k in ("state", "mask", "obs") if k in tr})
         params, opt_state, parts = sgd(ts.params, ts.opt_state, ts.norm, data, k_sgd)
         metrics = {k: jnp.sum(v) for k, v in stats.items() if k != "reward"}
         metrics["rollout/reward"] = jnp.mean(stats["reward"])

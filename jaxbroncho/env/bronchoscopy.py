@@ -1,7 +1,8 @@
 """The bronchoscopy environment: a ``brax.envs.base.Env`` for one robot.
 
 POMDP of the paper (section III-B): the observation is the three latest
-endoscope frames and the robot's backbone points; the action one of the 12
+endoscope frames and the robot's backbone points (and, for a policy that
+wants it, which actions are not spent at a limit); the action one of the 12
 discrete actuations; the reward Eq. 1-5. One step is a pipeline of stages:
 
     robot  = physics.apply_action(...)   # actuation command, clipped
@@ -33,7 +34,13 @@ from jaxbroncho.env.config import (
     EnvConfig,
     anatomy_configs,
 )
-from jaxbroncho.env.reward import locate, remaining_path, reward_and_exit, safe_norm
+from jaxbroncho.env.reward import (
+    locate,
+    project_on_path,
+    remaining_path,
+    reward_and_exit,
+    safe_norm,
+)
 from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
 from jaxbroncho.physics.actuation import clip_actuation
 from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
@@ -63,6 +70,8 @@ class EnvState:
       brightness: () float in [0, 1]: the latest frame's mean intensity
         (``_frame``; kept here so that every state, not only the metrics that
         a caller may drop, holds a second use of the shaded image).
+      restarted: () bool: the episode began from another episode's state
+        (``BronchoEnv.restart``, a training curriculum), not from a reset.
     """
 
     robot: physics.RobotState
@@ -77,6 +86,7 @@ class EnvState:
     stiffness: jax.Array
     last_action: jax.Array
     brightness: jax.Array
+    restarted: jax.Array
 
 
 class BronchoEnv(Env):
@@ -168,6 +178,7 @@ class BronchoEnv(Env):
         return {
             "pixels/frames": (3, c.height, c.width, 3),
             "proprio": (3 * self.config.n_backbone,),
+            "action_mask": (NUM_ACTIONS,),
         }
 
     @property
@@ -208,6 +219,7 @@ class BronchoEnv(Env):
             stiffness=stiffness,
             last_action=jnp.asarray(-1, jnp.int32),
             brightness=brightness,
+            restarted=jnp.zeros((), bool),
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -222,6 +234,34 @@ class BronchoEnv(Env):
             metrics=self._metrics(es, robot, zero, jnp.zeros((), bool), brightness),
             info=info,
         )
+
+    def restart(self, state: State) -> State:
+        """``state``, a running episode's, as the first state of a new episode:
+        the robot, frames, task, stiffness and path branch kept, the episode's
+        counters (actions, travel, force statistics, exit) started afresh and
+        ``restarted`` set. For a training curriculum that restarts episodes
+        deep in the airway (``CachedAutoReset.restart_deepest``)."""
+        es: EnvState = state.pipeline_state
+        zero = jnp.zeros((), es.travel.dtype)
+        es = es.replace(steps=jnp.zeros_like(es.steps), travel=zero, force_max=zero,
+                        force_sum=zero, reason=jnp.asarray(EXIT_NONE, jnp.int32),
+                        last_action=jnp.asarray(-1, jnp.int32), restarted=jnp.ones((), bool))
+        model = self.robot_model(es.stiffness)
+        info = dict(state.info)
+        info.update(truncation=zero, action_clipped=zero, terms=self._zero_terms())
+        return state.replace(
+            pipeline_state=es, obs=self._obs(model, es), reward=zero, done=zero,
+            metrics=self._metrics(es, es.robot, zero, es.robot.converged, es.brightness),
+            info=info)
+
+    def depth(self, state: State) -> jax.Array:
+        """() float, m: how far along its reference path an episode's tip is: the
+        arc length of its projection on branches k and k + 1 (``project_on_path``),
+        for ranking states."""
+        es: EnvState = state.pipeline_state
+        tip = physics.tip_pose(self.robot_model(es.stiffness), es.robot)[0]
+        t = self.tasks
+        return project_on_path(t.lines[es.task], t.num[es.task], tip, es.k)[2]
 
     def draw_task(self, key: jax.Array) -> jax.Array:
         """() int32: the task row of a reset, from its key: uniform over the rows
@@ -260,6 +300,9 @@ class BronchoEnv(Env):
             cfg, tip, robot_dir, branch_dir, t.ends[es.task, k], t.target[es.task], f_now,
             path_dist, progress,
         )
+        # The stall cost: the actuators stalled at their force limit against the wall.
+        terms["r_s"] = -robot.stalled.astype(reward.dtype)
+        reward = reward + cfg.w_stall * terms["r_s"]
         steps = es.steps + 1
         numerical = robot.nonfinite
         timeout = (steps >= cfg.max_actions) & (reason == EXIT_NONE)
@@ -313,6 +356,19 @@ class BronchoEnv(Env):
         """(12,) bool: the convenience prior's mask (sheath before generation 3)."""
         sheath = es.k < PRIOR_GENERATION
         return jnp.where(jnp.arange(NUM_ACTIONS) < SHEATH_ACTIONS, sheath, ~sheath)
+
+    def action_mask(self, model: physics.RobotModel, es: EnvState) -> jax.Array:
+        """(12,) bool: the actions that would still move the robot's actuation
+        (``physics.action_moves``): False for one at its limit, which the step
+        would clip to a no-op (the sheath bend at its 1.57 rad disc, the
+        endoscope at its full extension). Under ``prior`` an action is judged
+        by the action it is mapped to. The observation's ``action_mask``; a
+        policy may use it to leave spent actions out (``PPOConfig.mask_actions``).
+        """
+        moves = physics.action_moves(model, es.robot.actuation)
+        if self.config.prior:
+            moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
+        return moves
 
     def apply_prior(self, es: EnvState, action: jax.Array) -> jax.Array:
         """Map an action of the disallowed tube to the same action of the allowed one."""
@@ -377,6 +433,7 @@ class BronchoEnv(Env):
         return {
             "pixels/frames": es.frames,
             "proprio": jnp.where(jnp.isfinite(proprio), proprio, 0.0),
+            "action_mask": self.action_mask(model, es),
         }
 
     def _metrics(self, es: EnvState, robot, f_now, converged, brightness) -> dict:
@@ -394,10 +451,11 @@ class BronchoEnv(Env):
             "episode/generation": es.k.astype(jnp.float32),
             "episode/exit_reason": es.reason.astype(jnp.float32),
             "episode/anatomy": self.tasks.anatomy[es.task].astype(jnp.float32),
+            "episode/restarted": es.restarted.astype(jnp.float32),
         }
 
     @staticmethod
     def _zero_terms() -> dict:
         z = jnp.zeros(())
-        return {"r_d": z, "r_a": z, "r_p": z, "r_b": z, "r_g": z, "angle": z}
+        return {"r_d": z, "r_a": z, "r_p": z, "r_b": z, "r_g": z, "angle": z, "r_s": z}
 

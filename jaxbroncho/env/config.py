@@ -38,7 +38,7 @@ class EnvConfig:
       random_generations: inclusive generation range of random targets.
       random_lobes: lobes of random targets.
     Reward (paper Eq. 1-5, and one term of ours):
-    R = w_distance * r_d + w_angle * r_a + w_progress * r_p + r_b + r_g.
+    R = w_distance * r_d + w_angle * r_a + w_progress * r_p + w_stall * r_s + r_b + r_g.
       w_distance: weight of r_d = -||tip - g_k|| [1/m].
       w_angle: weight of r_a = -(exp(angle / pi) - 1) [-].
       w_progress: weight of r_p, the step's progress along the reference
@@ -47,6 +47,10 @@ class EnvConfig:
         r_d, whose goal g_k jumps to the next branch's end when the tip
         enters it (so that entering costs reward), it never pays for
         waiting: it is a potential difference, summing to the path covered.
+      w_stall: weight of r_s = -1 on a step whose actuators stalled at their
+        force limit against the wall (``RobotState.stalled``), 0 otherwise [-;
+        0 = the paper's reward]. The actuators stall at 2 N, below the 3 N
+        force exit, so without it pushing on a wall costs nothing.
       break_penalty: r_b on an exit [-].
       goal_reward: r_g on success [-].
     Ends:
@@ -87,6 +91,7 @@ class EnvConfig:
     w_distance: float = 10.0
     w_angle: float = 0.1
     w_progress: float = 0.0
+    w_stall: float = 0.0
     break_penalty: float = -20.0
     goal_reward: float = 10.0
     success_radius: float = 7e-3
@@ -123,6 +128,7 @@ class EnvConfig:
         _range("w_distance", self.w_distance, 0.0, 1e4)
         _range("w_angle", self.w_angle, 0.0, 1e4)
         _range("w_progress", self.w_progress, 0.0, 1e5)
+        _range("w_stall", self.w_stall, 0.0, 1e4)
         _range("break_penalty", self.break_penalty, -1e4, 0.0)
         _range("goal_reward", self.goal_reward, 0.0, 1e4)
         _range("success_radius", self.success_radius, 1e-4, 0.1)

@@ -26,7 +26,8 @@ class BronchoVectorEnv(VectorEnv):
     """``num_envs`` copies of a ``BronchoEnv`` stepped together under one jit.
 
     Observation: Dict(frames: Box(0, 255, (3, H, W, 3), uint8), proprio:
-    Box(-inf, inf, (3 n,), float32)); action: Discrete(12) per sub-env.
+    Box(-inf, inf, (3 n,), float32), action_mask: MultiBinary(12), 1 where
+    the action is not spent at a limit); action: Discrete(12) per sub-env.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -41,6 +42,7 @@ class BronchoVectorEnv(VectorEnv):
             {
                 "frames": gym.spaces.Box(0, 255, shapes["pixels/frames"], np.uint8),
                 "proprio": gym.spaces.Box(-np.inf, np.inf, shapes["proprio"], np.float32),
+                "action_mask": gym.spaces.MultiBinary(NUM_ACTIONS),
             }
         )
         self.single_action_space = gym.spaces.Discrete(NUM_ACTIONS)
@@ -59,6 +61,7 @@ class BronchoVectorEnv(VectorEnv):
         return {
             "frames": np.asarray(obs["pixels/frames"]),
             "proprio": np.asarray(obs["proprio"], np.float32),
+            "action_mask": np.asarray(obs["action_mask"], np.int8),
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -141,6 +141,52 @@ class CachedAutoReset(Wrapper):
         info.update({FIRST_PIPELINE_STATE: first.pipeline_state, FIRST_OBS: first.obs})
         return state.replace(info=info)
 
+    def restart_deepest(self, state: State, rng: jax.Array, count: int) -> tuple[State, jax.Array]:
+        """Cut ``count`` running episodes, drawn at random, and restart them from
+        the states of the ``count`` running episodes deepest along their paths
+        (a training curriculum in the spirit of Go-Explore: the hard end of the
+        path is practised without walking to it every time).
+
+        The sources are the ``count`` environments of largest ``env.depth`` (m
+        along the path); each is copied by ``env.restart`` (same robot and
+        frames, fresh episode counters, ``restarted`` set) into a target slot;
+        the sources run on as they were. A target whose source is itself is
+        left alone. Call it between rollouts: a cut episode's last transition
+        then bootstraps from V of its last observation, as a truncation would.
+
+        state: the batched state; rng: one PRNG key; count: static int in [0, B].
+        Returns (state, (B,) bool: the environments restarted).
+        """
+        batch = state.done.shape[0]
+        if not 0 <= count <= batch:
+            raise ValueError(f"restart_deepest: count = {count} must be in [0, {batch}]")
+        if count == 0:
+            return state, jnp.zeros(batch, bool)
+        k_tie, k_slot = jax.random.split(rng)
+        depth = jax.vmap(self.env.depth)(state)
+        # A tiny random tie-break, so that equal depths do not always favour low indices.
+        depth = depth + 1e-6 * jax.random.uniform(k_tie, depth.shape)
+        _, src = jax.lax.top_k(depth, count)
+        dst = jax.random.permutation(k_slot, batch)[:count]
+        env_keys = [k for k in state.info if k not in CACHED_INFO_KEYS]
+        base = state.replace(info={k: state.info[k] for k in env_keys})
+        fresh = jax.vmap(self.env.restart)(jax.tree.map(lambda x: x[src], base))
+        use = src != dst
+        replaced = jnp.zeros(batch, bool).at[dst].set(use)
+
+        def put(old, new):
+            keep = jnp.reshape(use, use.shape + (1,) * (new.ndim - 1))
+            return old.at[dst].set(jnp.where(keep, new, old[dst]))
+
+        info = dict(state.info)
+        info.update({k: jax.tree.map(put, state.info[k], fresh.info[k]) for k in env_keys})
+        out = state.replace(
+            pipeline_state=jax.tree.map(put, state.pipeline_state, fresh.pipeline_state),
+            obs=jax.tree.map(put, state.obs, fresh.obs),
+            reward=put(state.reward, fresh.reward), done=put(state.done, fresh.done),
+            metrics=jax.tree.map(put, state.metrics, fresh.metrics), info=info)
+        return out, replaced
+
     def step(self, state: State, action: jax.Array) -> State:
         """action: (B,) int."""
         info = {k: v for k, v in state.info.items() if k not in CACHED_INFO_KEYS}

@@ -83,3 +83,52 @@ def test_ppo_loss_matches_a_hand_computation():
     np.testing.assert_allclose(float(parts["loss/entropy"]), entropy, rtol=1e-4)
     np.testing.assert_allclose(float(loss), policy + 0.5 * value_loss - 0.01 * entropy,
                                rtol=1e-4, atol=1e-6)
+
+
+def test_masked_policy_and_loss_by_hand():
+    """With ``mask_actions`` the observation's ``action_mask`` takes the masked
+    actions out of the policy: probability 0, the others renormalised, and the
+    loss (the stored-state path of a frozen encoder too) is the hand computation
+    on the renormalised distribution. Without the flag the mask is ignored."""
+    cfg = preset("tiny")
+    ppo = PPOConfig(clip=0.2, c1=0.5, c2=0.01, num_envs=4, rollout_steps=2, minibatches=1)
+    agent = Agent(cfg.encoder, cfg.image_size, 3 * cfg.n_backbone, 16, 2, mask_actions=True)
+    params = init_params(agent, cfg, jax.random.PRNGKey(3))
+    rng = np.random.default_rng(2)
+    n = 8
+    mask = rng.random((n, NUM_ACTIONS)) < 0.6
+    mask[:, 0] = True  # at least one action each
+    obs = {"pixels/frames": jnp.asarray(rng.integers(0, 255, (n, 3, 16, 16, 3)), jnp.uint8),
+           "proprio": jnp.asarray(rng.normal(size=(n, 3 * cfg.n_backbone)), jnp.float32),
+           "action_mask": jnp.asarray(mask)}
+    norm = Normaliser(jnp.zeros(3 * cfg.n_backbone), jnp.ones(3 * cfg.n_backbone))
+    logits, _ = policy_apply(agent, params, norm, obs)
+    raw, _ = policy_apply(agent.clone(mask_actions=False), params, norm, obs)
+    raw = np.asarray(raw, np.float64)
+    np.testing.assert_array_equal(np.asarray(logits)[mask], np.asarray(raw)[mask])
+    probs = np.asarray(jax.nn.softmax(logits), np.float64)
+    assert np.all(probs[~mask] == 0.0)
+    sampled = jax.vmap(jax.random.categorical)(jax.random.split(jax.random.PRNGKey(0), n),
+                                                jnp.repeat(logits[:1], n, 0))
+    assert mask[0, np.asarray(sampled)].all()
+
+    # Hand: the log-softmax over the allowed actions only.
+    z = np.where(mask, raw, -np.inf)
+    lp_all = z - np.log(np.exp(z).sum(-1, keepdims=True))
+    action = np.array([rng.choice(np.flatnonzero(m)) for m in mask])
+    lp = lp_all[np.arange(n), action]
+    old = lp + rng.uniform(-0.5, 0.5, n)
+    adv_raw, target = rng.normal(size=n), rng.normal(size=n)
+    p = np.exp(lp_all)
+    entropy = np.mean(-np.where(mask, p * lp_all, 0.0).sum(-1))
+    adv = (adv_raw - adv_raw.mean()) / (adv_raw.std() + 1e-8)
+    ratio = np.exp(lp - old)
+    policy = -np.mean(np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv))
+    common = {"action": jnp.asarray(action), "logp": jnp.asarray(old, jnp.float32),
+              "adv": jnp.asarray(adv_raw, jnp.float32), "target": jnp.asarray(target, jnp.float32)}
+    states = agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]), method=Agent.encode)
+    for batch in ({"obs": obs, **common}, {"state": states, "mask": obs["action_mask"], **common}):
+        _, parts = jax.jit(lambda p, b: ppo_loss(agent, p, norm, b, ppo))(params, batch)
+        np.testing.assert_allclose(float(parts["loss/policy"]), policy, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(float(parts["loss/entropy"]), entropy, rtol=1e-4)
+        assert np.isfinite(float(parts["loss/entropy"]))

@@ -26,12 +26,17 @@ from jaxbroncho.env.wrappers import CachedAutoReset
 
 @pytest.mark.parametrize("freeze", [False, True], ids=["fine-tuned", "frozen"])
 def test_ppo_learns_the_corridor(freeze):
-    """Both SGD paths learn: through the encoder, and (frozen) on the rollout's stored states."""
+    """Both SGD paths learn: through the encoder, and (frozen) on the rollout's stored
+    states, the latter with the action mask and the deep-restart curriculum on: a
+    quarter of the environments restart each update from the farthest along, and
+    their episodes are counted apart from those from resets."""
     cfg = preset("tiny")
     ppo = dataclasses.replace(cfg.ppo, num_envs=16, rollout_steps=16, epochs=4, minibatches=4,
                               lr=1e-3, encoder_lr=1e-3, hidden=64, layers=2,
-                              freeze_encoder=freeze)
-    agent = Agent(cfg.encoder, SIZE, 3 * N_BACKBONE, ppo.hidden, ppo.layers)
+                              freeze_encoder=freeze, mask_actions=freeze,
+                              restart_share=0.25 if freeze else 0.0)
+    agent = Agent(cfg.encoder, SIZE, 3 * N_BACKBONE, ppo.hidden, ppo.layers,
+                  mask_actions=ppo.mask_actions)
     params = init_params(agent, cfg, jax.random.PRNGKey(0))
     wrapper = CachedAutoReset(Corridor())
     tx = make_optimizer(ppo, params)
@@ -41,11 +46,14 @@ def test_ppo_learns_the_corridor(freeze):
                     norm=norm, key=jax.random.PRNGKey(2), update=jnp.zeros((), jnp.int32),
                     env_steps=jnp.zeros((), jnp.int32), ep_return=jnp.zeros(16))
     update = jax.jit(make_update(agent, wrapper, ppo, tx))
-    rates = []
+    rates, restarted = [], 0.0
     while len(rates) < 60 and not (len(rates) >= 5 and np.mean(rates[-5:]) > 0.9):
         ts, m = update(ts)
         rates.append(float(m["success"]) / max(float(m["episodes"]), 1.0))
+        restarted += float(m["restart_episodes"])
+        assert float(m["restart_success"]) <= float(m["restart_episodes"])
     assert int(ts.env_steps) == len(rates) * 16 * 16
+    assert (restarted > 0) == freeze
     # A uniform policy reaches the goal in 16 steps about 1% of the time.
     assert np.mean(rates[:2]) < 0.3, rates
     assert np.mean(rates[-5:]) > 0.9, rates

@@ -205,13 +205,40 @@ def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
     assert np.all(np.isfinite(np.asarray(out.obs["proprio"])))
 
 
-def test_prior_through_step(env, jitted, first_state):
+@pytest.fixture(scope="module")
+def prior_env(env):
+    """``env`` with the convenience prior and a stall cost, and its jitted step."""
+    e = BronchoEnv(env.config.replace(prior=True, w_stall=0.5), airway=env.airway,
+                   robot=env.robot_config, camera=env.camera, progress=False)
+    return e, jax.jit(e.step)
+
+
+def test_stall_cost_by_hand(prior_env, first_state):
+    """A sheath bent fully to one side and pushed on stalls against the trachea's wall
+    at the actuators' force limit; that step's reward carries w_stall * r_s with
+    r_s = -1, and every step's reward is the sum of its weighted terms."""
+    e, step = prior_env
+    cfg = e.config
+    s = first_state
+    stalled = []
+    for a in [2] * 8 + [0] * 40:
+        s = step(s, jnp.int32(a))
+        t = {k: float(v) for k, v in s.info["terms"].items()}
+        want = (cfg.w_distance * t["r_d"] + cfg.w_angle * t["r_a"] + cfg.w_progress * t["r_p"]
+                + cfg.w_stall * t["r_s"] + t["r_b"] + t["r_g"])
+        assert float(s.reward) == pytest.approx(want, rel=1e-5, abs=1e-6)
+        assert t["r_s"] == -float(s.pipeline_state.robot.stalled)
+        stalled.append(bool(s.pipeline_state.robot.stalled))
+        if float(s.done):
+            break
+    assert any(stalled), "the bent sheath should stall on the wall"
+
+
+def test_prior_through_step(env, jitted, first_state, prior_env):
     """With prior=True, step moves the tube the prior allows: before generation 3 an
     endoscope bend moves the robot exactly as the sheath's same bend does without the
     prior, and from generation 3 a sheath insertion as an endoscope extension."""
-    prior_env = BronchoEnv(env.config.replace(prior=True), airway=env.airway,
-                           robot=env.robot_config, camera=env.camera, progress=False)
-    step_prior = jax.jit(prior_env.step)
+    step_prior = prior_env[1]
     s0 = first_state
     deep = s0.replace(pipeline_state=s0.pipeline_state.replace(k=jnp.int32(3)))
     for state, asked, allowed in ((s0, 8, 2), (deep, 0, 6)):
@@ -232,6 +259,60 @@ def test_prior_maps_actions_to_the_allowed_tube(env, first_state):
     deep = es.replace(k=jnp.int32(3))
     assert int(env.apply_prior(deep, jnp.int32(0))) == 6
     assert np.asarray(env.allowed_actions(es)).tolist() == [True] * 6 + [False] * 6
+
+
+def test_observed_action_mask(env, jitted, first_state, prior_env):
+    """The observation's ``action_mask`` is ``physics.action_moves`` of the state's
+    actuation, and under the prior the mapped action's. Retracting the sheath from
+    its 20 mm start to its 10 mm minimum takes four steps (the fourth moves 1 mm,
+    a third of a step); after them retracting is spent."""
+    from jaxbroncho.physics import action_moves
+
+    rc = env.robot_config
+    assert rc.insertion_init - 4 * rc.step_translation < rc.insertion_min
+    assert rc.insertion_init - 3 * rc.step_translation > rc.insertion_min
+    s = first_state
+    assert np.asarray(s.obs["action_mask"]).dtype == bool
+    assert np.asarray(s.obs["action_mask"]).all()  # the start is inside every limit
+    masks = []
+    for _ in range(4):
+        s = jitted[1](s, jnp.int32(1))
+        masks.append(np.asarray(s.obs["action_mask"]))
+    assert all(m.all() for m in masks[:3])
+    assert np.flatnonzero(~masks[3]).tolist() == [1]
+    es = s.pipeline_state
+    model = env.robot_model(es.stiffness)
+    np.testing.assert_array_equal(masks[3], np.asarray(action_moves(model, es.robot.actuation)))
+    # Under the prior, before generation 3 the endoscope's retraction (7) is the
+    # sheath's (1), spent too; from generation 3 the sheath's (1) is the endoscope's (7).
+    prior = prior_env[0]
+    assert np.flatnonzero(~np.asarray(prior.action_mask(model, es))).tolist() == [1, 7]
+    deep = es.replace(k=jnp.int32(3))
+    assert np.asarray(prior.action_mask(model, deep)).all()
+
+
+def test_restart_keeps_the_robot_and_starts_the_counters_afresh(env, jitted, first_state):
+    """``restart``: a running state as a new episode's first (robot, frames, branch
+    kept; actions, travel, forces, exit and reward zeroed; ``restarted`` in the
+    state and the metrics). ``depth`` grows with the insertion by about its step."""
+    s = first_state
+    for _ in range(3):
+        s = jitted[1](s, jnp.int32(0))
+    r = env.restart(s)
+    es, rs = s.pipeline_state, r.pipeline_state
+    np.testing.assert_array_equal(np.asarray(rs.robot.nodes), np.asarray(es.robot.nodes))
+    np.testing.assert_array_equal(np.asarray(r.obs["pixels/frames"]),
+                                  np.asarray(s.obs["pixels/frames"]))
+    assert int(es.steps) == 3 and int(rs.steps) == 0
+    assert float(es.travel) > 0 and float(rs.travel) == 0.0 and float(rs.force_sum) == 0.0
+    assert int(rs.k) == int(es.k) and int(rs.last_action) == -1
+    assert float(r.reward) == 0.0 and float(r.done) == 0.0
+    assert bool(rs.restarted) and not bool(es.restarted)
+    assert float(r.metrics["episode/restarted"]) == 1.0
+    assert float(s.metrics["episode/restarted"]) == 0.0
+    # Three 3 mm insertions down the straight trachea: the tip's projection moved ~9 mm.
+    gain = float(env.depth(s)) - float(env.depth(first_state))
+    assert gain == pytest.approx(9e-3, rel=0.15)
 
 
 def test_random_target_mode(small_airway_env, env):
@@ -279,6 +360,7 @@ def test_gymnasium_adapter(env):
     again, _ = venv.reset(seed=0)
     np.testing.assert_array_equal(obs["proprio"], again["proprio"])  # reset(seed) repeats
     assert venv.single_observation_space["frames"].contains(obs["frames"][0])
+    assert venv.single_observation_space["action_mask"].contains(obs["action_mask"][0])
     # Env 0 one action before the limit: this step truncates it, and (same-step
     # auto-reset) returns its next episode's first observation, with the finished
     # episode's last one and metrics in infos.
