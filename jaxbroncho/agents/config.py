@@ -299,8 +299,8 @@ def from_dict(d: dict) -> TrainConfig:
     # Runs saved before the progress term trained on the paper's reward alone.
     d.setdefault("w_progress", 0.0)
     d.setdefault("w_stall", 0.0)  # and before the stall cost without it
-    # ... and before the action mask without it.
-    d["ppo"] = {"mask_actions": False, **d["ppo"]}
+    # ... and before the action mask and the restarts without them.
+    d["ppo"] = {"mask_actions": False, "restart_share": 0.0, **d["ppo"]}
     return TrainConfig(
         **{k: v for k, v in d.items() if k not in ("encoder", "pretrain", "ppo")},
         encoder=EncoderConfig(**tup(d["encoder"])),
