@@ -523,3 +523,120 @@ def bake_capsules(
         far=jnp.asarray(far, jnp.float32),
         band=jnp.asarray(band, jnp.float32),
     )
+
+
+def bake_dense(
+    values: np.ndarray,
+    origin,
+    spacing: float,
+    band: float = 5e-3,
+    far: float | None = None,
+    dtype=np.float32,
+    max_bytes: int | None = None,
+) -> SDFGrid:
+    """Store a dense SDF volume (an imported airway's) as a two-level brick grid.
+
+    The fine level is the volume's own lattice (no interpolation), the coarse
+    level every other sample; bricks are kept and refined by the same rule as
+    ``bake_capsules`` (coarse within ``band`` outside the wall, fine in the
+    lumen and ``FINE_SHELL`` outside it), judged from the samples themselves.
+
+    Args:
+      values: (nx, ny, nz) float, metres: the SDF (negative in the lumen) at
+        ``origin + spacing * (i, j, k)``. Samples off the volume read ``far``,
+        so the volume must reach at least ``band`` outside the wall.
+      origin: (3,) float, metres, world frame: position of ``values[0, 0, 0]``.
+      spacing: metres: the lattice spacing, which becomes the fine spacing h.
+      band: accurate band outside the wall, metres.
+      far: clamp value (default ``band + 8 * spacing``), metres.
+      dtype: storage dtype of the pool.
+      max_bytes: refuse (``GridTooLarge``) before filling a larger grid.
+    Returns:
+      the grid.
+    """
+    values = np.asarray(values)
+    if values.ndim != 3 or min(values.shape) < 2:
+        raise ValueError(f"bake_dense needs a 3-D volume, got shape {values.shape}")
+    far = float(far) if far is not None else band + 8 * spacing
+    if far <= band:
+        raise ValueError(f"far ({far}) must exceed band ({band})")
+    span = 2 * BRICK  # fine samples per coarse brick edge
+    m = span  # one empty coarse brick of margin before the volume
+    nb = -(-(np.asarray(values.shape) + m) // span) + 1
+    padded = np.full(nb * span + 1, far, np.float32)
+    sl = tuple(slice(m, m + n) for n in values.shape)
+    padded[sl] = np.minimum(values, far)
+    # Per coarse brick, the smallest sample of its own cells; its apron lies
+    # within one fine cell diagonal of them (the SDF is 1-Lipschitz).
+    core = padded[:-1, :-1, :-1].reshape(nb[0], span, nb[1], span, nb[2], span)
+    bmin = core.min(axis=(1, 3, 5))
+    slack = math.sqrt(3) * spacing
+    refined = bmin <= FINE_SHELL + slack
+    active = (bmin <= band + slack) & ~refined
+    coarse_cells, ref_cells = np.argwhere(active), np.argwhere(refined)
+    n_coarse, n_ref = len(coarse_cells), len(ref_cells)
+    nbytes = (n_coarse + 8 * n_ref) * APRON**3 * np.dtype(dtype).itemsize
+    if max_bytes is not None and nbytes > max_bytes:
+        raise GridTooLarge(int(nbytes), int(max_bytes))
+    table = -np.ones(nb, np.int32)
+    table[tuple(coarse_cells.T)] = np.arange(n_coarse, dtype=np.int32)
+    table[tuple(ref_cells.T)] = -2 - np.arange(n_ref, dtype=np.int32)
+    subtable = (
+        (n_coarse + 8 * np.arange(n_ref, dtype=np.int32)[:, None] + np.arange(8))
+        .reshape(n_ref, 2, 2, 2)
+        .astype(np.int32)
+    )
+    octs = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
+    # Lattice index of each pool brick's first sample, and its sample stride.
+    first = np.concatenate([coarse_cells * span, (ref_cells[:, None] * span + octs * BRICK)
+                            .reshape(-1, 3)]).astype(np.int64)
+    stride = np.concatenate([np.full(n_coarse, 2), np.ones(8 * n_ref, int)])
+    k = np.arange(APRON)
+    pool = np.empty((len(first), APRON, APRON, APRON), dtype)
+    for c0 in range(0, len(first), 4096):  # chunks keep the gather's index arrays small
+        f, s = first[c0 : c0 + 4096], stride[c0 : c0 + 4096, None]
+        ix, iy, iz = (f[:, d, None] + s * k for d in range(3))
+        pool[c0 : c0 + 4096] = padded[ix[:, :, None, None], iy[:, None, :, None],
+                                      iz[:, None, None, :]]
+    lattice_origin = np.asarray(origin, np.float64) - m * spacing
+    return SDFGrid(
+        origin=jnp.asarray(lattice_origin, jnp.float32),
+        spacing=jnp.asarray(spacing, jnp.float32),
+        table=jnp.asarray(table),
+        subtable=jnp.asarray(subtable),
+        pool=jnp.asarray(pool.ravel()),
+        far=jnp.asarray(far, jnp.float32),
+        band=jnp.asarray(band, jnp.float32),
+    )
+
+
+def dense_from_grid(grid: SDFGrid) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's samples on its coarse lattice, as one dense volume (numpy).
+
+    Reads the pool directly (no interpolation): a coarse brick gives its own
+    samples, a refined one every other sample of its fine bricks, an empty
+    one ``far``. For voxelising a generated airway at twice its fine spacing.
+
+    Returns:
+      values: (8 nx, 8 ny, 8 nz) float32, metres, at ``origin + 2 h (i, j, k)``.
+      origin: (3,) float64, metres: the grid's origin.
+    """
+    table = np.asarray(grid.table)
+    sub = np.asarray(grid.subtable)
+    pool = np.asarray(grid.pool, np.float32).reshape(-1, APRON, APRON, APRON)
+    nx, ny, nz = table.shape
+    out = np.full((nx, ny, nz, BRICK, BRICK, BRICK), float(grid.far), np.float32)
+    cells = np.argwhere(table >= 0)
+    out[tuple(cells.T)] = pool[table[tuple(cells.T)], :BRICK, :BRICK, :BRICK]
+    ref = np.argwhere(table <= -2)
+    half = BRICK // 2
+    for ox in range(2):
+        for oy in range(2):
+            for oz in range(2):
+                ids = sub[-2 - table[tuple(ref.T)], ox, oy, oz]
+                out[tuple(ref.T) + (slice(ox * half, (ox + 1) * half),
+                                    slice(oy * half, (oy + 1) * half),
+                                    slice(oz * half, (oz + 1) * half))] = (
+                    pool[ids, :BRICK:2, :BRICK:2, :BRICK:2])
+    vol = out.transpose(0, 3, 1, 4, 2, 5).reshape(nx * BRICK, ny * BRICK, nz * BRICK)
+    return vol, np.asarray(grid.origin, np.float64)
