@@ -2,7 +2,9 @@
 
 ``build_airway(config)`` grows the tree, checks the grid fits in memory,
 bakes the SDF (cached on disk, keyed by the config) and returns one
-immutable ``Airway``. Knows nothing of robots, cameras or RL.
+immutable ``Airway``; for an imported airway (``config.source``, a case file
+written by ``save_case``) it loads the file instead. Knows nothing of robots,
+cameras or RL.
 """
 
 from __future__ import annotations
@@ -20,7 +22,13 @@ from flax import struct
 
 from jaxbroncho.airways import sdf as sdf_lib
 from jaxbroncho.airways import tasks as tasks_lib
-from jaxbroncho.airways.config import AirwayConfig, get_case
+from jaxbroncho.airways.config import (
+    CASE_FORMAT,
+    AirwayConfig,
+    case_file_meta,
+    get_case,
+    is_case_file,
+)
 from jaxbroncho.airways.generator import generate_tree
 from jaxbroncho.airways.tree import AirwayTree
 
@@ -85,7 +93,10 @@ def cache_dir() -> Path:
 
 
 def _cache_key(cfg: AirwayConfig) -> str:
-    blob = json.dumps({"v": CACHE_VERSION, **dataclasses.asdict(cfg)}, sort_keys=True)
+    fields = dataclasses.asdict(cfg)
+    if not fields["source"]:  # generated trees keep the keys they had before imports
+        del fields["source"]
+    blob = json.dumps({"v": CACHE_VERSION, **fields}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -120,6 +131,12 @@ def build_airway(
         ``config.max_grid_bytes``.
     """
     cfg = get_case(config) if isinstance(config, str) else config
+    if cfg.source:
+        if not is_case_file(cfg.source):
+            raise ValueError(
+                f"airway {cfg.name!r} was imported from {cfg.source!r} and not saved; build it "
+                "from its case file (python -m jaxbroncho.airways.load ... --out CASE.npz)")
+        return load_case(cfg.source)
     tree, stats = generate_tree(cfg)
     caps = tree_capsules(tree, cfg.blend)
     path = cache_dir() / f"{cfg.name}-{_cache_key(cfg)}.npz"
@@ -146,3 +163,60 @@ def build_airway(
         config=cfg,
         stats=stats,
     )
+
+
+CASE_VERSION = 1
+_TREE_FIELDS = ("points", "radius", "parent", "children", "generation", "lobe")
+_GRID_FIELDS = ("origin", "spacing", "table", "subtable", "pool", "far", "band")
+
+
+def save_case(airway: Airway, path: str) -> None:
+    """Write an airway (an imported one) as a case file that ``--case PATH`` reads.
+
+    One ``.npz`` (no pickles): the tree's and the grid's arrays, the entry
+    pose, and a JSON ``meta`` entry with the config and the import's
+    statistics. Written to a temporary name and renamed, so a killed write
+    never leaves a broken case.
+    """
+    if not is_case_file(path):
+        raise ValueError(f"case file {path!r}: the name must end in .npz")
+    cfg = dataclasses.asdict(airway.config)
+    del cfg["source"]
+    meta = {"format": CASE_FORMAT, "version": CASE_VERSION, "config": cfg,
+            "stats": airway.stats}
+    arrays = {f"tree_{k}": np.asarray(getattr(airway.tree, k)) for k in _TREE_FIELDS}
+    arrays.update({f"grid_{k}": np.asarray(getattr(airway.grid, k)) for k in _GRID_FIELDS})
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.stem}.{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, meta=np.asarray(json.dumps(meta)), entry=np.asarray(airway.entry),
+                        entry_dir=np.asarray(airway.entry_dir), **arrays)
+    os.replace(tmp, out)
+
+
+def load_case(path: str) -> Airway:
+    """The airway of a case file written by ``save_case``.
+
+    Its ``caps`` (the analytic field's capsules) are the tubes of the
+    imported centerlines and radii, an approximation of the lumen: the grid,
+    from the mask's distance transform, is the airway that physics and
+    rendering use.
+
+    Raises:
+      ValueError: a missing or foreign file, or one of a newer format.
+    """
+    meta = case_file_meta(path)
+    if meta.get("version", 0) > CASE_VERSION:
+        raise ValueError(f"case file {path!r} has format version {meta['version']}, newer than "
+                         f"this jaxbroncho's {CASE_VERSION}")
+    with np.load(path, allow_pickle=False) as z:
+        missing = [k for k in ("entry", "entry_dir", *(f"tree_{f}" for f in _TREE_FIELDS),
+                               *(f"grid_{f}" for f in _GRID_FIELDS)) if k not in z.files]
+        if missing:
+            raise ValueError(f"case file {path!r} lacks {', '.join(missing)}")
+        tree = AirwayTree(**{k: jnp.asarray(z[f"tree_{k}"]) for k in _TREE_FIELDS})
+        grid = sdf_lib.SDFGrid(**{k: jnp.asarray(z[f"grid_{k}"]) for k in _GRID_FIELDS})
+        entry, entry_dir = jnp.asarray(z["entry"]), jnp.asarray(z["entry_dir"])
+    cfg = AirwayConfig(**meta["config"], source=os.path.abspath(path))
+    return Airway(tree=tree, caps=tree_capsules(tree, cfg.blend), grid=grid, entry=entry,
+                  entry_dir=entry_dir, config=cfg, stats=meta.get("stats", {}))

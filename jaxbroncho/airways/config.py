@@ -9,7 +9,9 @@ cases. Knows nothing of SDFs, robots or rendering.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 
 from jaxbroncho.checks import check_number
 
@@ -65,6 +67,11 @@ class AirwayConfig:
       grid_spacing: SDF grid sample spacing [m, 5e-5 - 5e-4].
       grid_band: accurate SDF band outside the wall [m, 1e-3 - 2e-2].
       max_grid_bytes: refuse to bake grids larger than this [bytes].
+      source: for an imported airway, the file it came from: a case file
+        (``.npz``, made by ``python -m jaxbroncho.airways.load``), which
+        ``build_airway`` loads instead of growing a tree, or the label map or
+        mesh of an import not saved yet; empty for a generated tree. The
+        growth fields are unused when it is set.
     """
 
     name: str = "default"
@@ -83,10 +90,13 @@ class AirwayConfig:
     grid_spacing: float = 0.25e-3
     grid_band: float = 5e-3
     max_grid_bytes: int = 3 * 2**30
+    source: str = ""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"AirwayConfig.name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.source, str):
+            raise ValueError(f"AirwayConfig.source must be a path string, got {self.source!r}")
         _check("seed", self.seed, 0, 2**31 - 1, int)
         _check("max_generation", self.max_generation, 3, MAX_SUPPORTED_GENERATION, int)
         _check("size_scale", self.size_scale, 0.5, 1.5)
@@ -122,8 +132,52 @@ CASES: dict[str, AirwayConfig] = {
 }
 
 
+CASE_SUFFIX = ".npz"
+CASE_FORMAT = "jaxbroncho-airway-case"
+
+
+def is_case_file(name: str) -> bool:
+    """Whether a ``--case`` value names an imported case file rather than a named case."""
+    return isinstance(name, str) and name.lower().endswith(CASE_SUFFIX)
+
+
+def case_file_meta(path: str) -> dict:
+    """The metadata of an imported case file (reads only its small ``meta`` entry).
+
+    Raises:
+      ValueError: a missing file, or one that is not a jaxbroncho case file.
+    """
+    import numpy as np
+
+    if not os.path.isfile(path):
+        raise ValueError(f"airway case file {path!r} does not exist")
+    hint = "make one with: python -m jaxbroncho.airways.load MASK_OR_MESH --out CASE.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    except (OSError, ValueError) as err:
+        raise ValueError(f"airway case file {path!r} cannot be read ({err}); {hint}") from None
+    if meta.get("format") != CASE_FORMAT:
+        raise ValueError(f"{path!r} is not a jaxbroncho airway case file; {hint}")
+    return meta
+
+
 def get_case(name: str, **overrides) -> AirwayConfig:
-    """The config of a named anatomy, optionally with fields overridden."""
+    """The config of a named anatomy, optionally with fields overridden.
+
+    ``name`` may also be the path of an imported case file (``.npz``): its
+    config then has ``source`` set to the file's absolute path, and nothing
+    can be overridden (an imported tree is not grown).
+    """
+    if is_case_file(name):
+        if overrides:
+            raise ValueError(
+                f"airway case {name!r} is imported: its tree is not grown, so "
+                f"{', '.join(sorted(overrides))} cannot be overridden")
+        meta = case_file_meta(name)
+        return AirwayConfig(**meta["config"], source=os.path.abspath(name))
     if name not in CASES:
-        raise ValueError(f"unknown airway case {name!r}; known cases: {', '.join(CASES)}")
+        raise ValueError(
+            f"unknown airway case {name!r}; known cases: {', '.join(CASES)}, or the path of "
+            "an imported case file (.npz)")
     return CASES[name].replace(**overrides) if overrides else CASES[name]

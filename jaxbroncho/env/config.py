@@ -9,7 +9,14 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from jaxbroncho.airways.config import CASES, LOBES, MAX_SUPPORTED_GENERATION, AirwayConfig
+from jaxbroncho.airways.config import (
+    CASES,
+    LOBES,
+    MAX_SUPPORTED_GENERATION,
+    AirwayConfig,
+    case_file_meta,
+    is_case_file,
+)
 from jaxbroncho.airways.tasks import task_spec
 from jaxbroncho.checks import check_number
 
@@ -32,7 +39,8 @@ class EnvConfig:
     """The environment's settings (units in brackets).
 
     Task:
-      case: airway case name ('default', 'case1', ...).
+      case: airway case name ('default', 'case1', ...), or the path of an
+        imported case file (``.npz``, ``python -m jaxbroncho.airways.load``).
       task: 'UL5', 'UR5', 'LL5', 'LOBE:GEN[:RULE]', or 'random' (a target is
         sampled at every reset among ``random_generations`` x ``random_lobes``).
       random_generations: inclusive generation range of random targets.
@@ -105,7 +113,12 @@ class EnvConfig:
     anatomies: int = 1
 
     def __post_init__(self):
-        if self.case not in CASES:
+        if is_case_file(self.case):  # an imported airway: the file must be a case file
+            case_file_meta(self.case)
+            if self.anatomies != 1:
+                raise ValueError("EnvConfig.anatomies must be 1 for an imported case (its "
+                                 "tree is not grown, so no other anatomies can be)")
+        elif self.case not in CASES:
             raise ValueError(f"EnvConfig.case {self.case!r} unknown; known: {', '.join(CASES)}")
         if self.task != RANDOM:
             task_spec(self.task)  # raises a ValueError naming the problem
