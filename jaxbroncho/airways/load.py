@@ -39,10 +39,11 @@ from jaxbroncho.checks import check_number
 MASK_SUFFIXES = (".nii", ".nii.gz", ".npy")
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
 WORLD_AXES = "LAS"  # jaxbroncho's frame: x to the patient's left, y anterior, z cranial
-# Working memory per voxel of the isotropic volume: the float32 distance and
-# its smoothed copy, scipy's float64 distance and int32 feature transform,
-# the labels and the masks (measured peak about 40 B per voxel).
-BYTES_PER_VOXEL = 44
+# Working memory per voxel of the isotropic box: the float32 distance and its
+# smoothed copy, scipy's float64 distance and int32 feature transform, the
+# masks, and the input itself. Measured: 4.05 GB peak importing the default
+# tree's 0.5 mm mask (a 447 x 278 x 531 box, 61 B per voxel).
+BYTES_PER_VOXEL = 64
 TRACHEA_DIAMETER = (8e-3, 35e-3)  # metres: plausible adult lumen, for the unit checks
 
 
@@ -71,7 +72,7 @@ class ImportConfig:
     points_per_branch: int = 8
     spur_ratio: float = 1.0
     spur_min: float | None = None
-    max_bytes: int = 4 * 2**30
+    max_bytes: int = 8 * 2**30
     label: int | None = None
 
     def __post_init__(self):
@@ -383,11 +384,12 @@ def airway_from_mask(
     # and shading); the radii come from the raw distance, which the Gaussian
     # would lower on the medial axis.
     sdf = ndimage.gaussian_filter(raw, config.smooth, mode="nearest") if config.smooth else raw
-    lumen = _largest_component(sdf < 0, "smoothed mask")
+    # (Should smoothing cut off a thread-thin part, the skeleton keeps its
+    # largest component.)
     tree, stats = centerline.tree_from_mask(
-        lumen, raw, box_origin, res, config.points_per_branch, root, config.spur_ratio,
+        sdf < 0, raw, box_origin, res, config.points_per_branch, root, config.spur_ratio,
         config.spur_min)
-    del lumen, raw
+    del raw
     grid = sdf_lib.bake_dense(sdf, box_origin, res, band=config.band)
     del sdf
     # Move the entry (the root end of the trachea) to the origin.
@@ -532,7 +534,7 @@ def main(argv=None) -> None:
     ap.add_argument("--resolution", type=float, default=0.5,
                     help="isotropic voxel of the skeleton and the SDF grid, mm (0.1-0.5)")
     ap.add_argument("--name", default=None, help="case name (default: the file's name)")
-    ap.add_argument("--max-gb", type=float, default=4.0, help="working-memory limit, GiB")
+    ap.add_argument("--max-gb", type=float, default=8.0, help="working-memory limit, GiB")
     ap.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     args = ap.parse_args(argv)
     caught = []

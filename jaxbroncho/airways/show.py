@@ -33,7 +33,12 @@ def draw_tree(airway: Airway, path: str, tasks=tuple(NAMED_TASKS)) -> None:
     cmap = matplotlib.colormaps["viridis"].resampled(gmax + 1)
     fig, axes = plt.subplots(1, 2, figsize=(13, 7.5), gridspec_kw={"width_ratios": [1.6, 1]})
     views = (("frontal (x: patient left, z: cranial)", 0), ("lateral (y: anterior)", 1))
-    paths = {name: np.asarray(airway.task(name).centerline) * 1e3 for name in tasks}
+    paths = {}
+    for name in tasks:
+        try:
+            paths[name] = np.asarray(airway.task(name).centerline) * 1e3
+        except ValueError:  # the tree has no such target (an imported one)
+            pass
     for ax, (title, h) in zip(axes, views, strict=True):
         order = np.argsort(-gen)  # draw the trachea last, on top
         for i in order[::-1]:
@@ -76,8 +81,9 @@ def draw_tree(airway: Airway, path: str, tasks=tuple(NAMED_TASKS)) -> None:
         ax.grid(alpha=0.2)
     sm = cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(-0.5, gmax + 0.5))
     fig.colorbar(sm, ax=axes, ticks=range(gmax + 1), label="generation", shrink=0.8)
+    origin = "imported" if airway.config.source else f"seed {airway.config.seed}"
     fig.suptitle(
-        f"airway '{airway.config.name}' (seed {airway.config.seed}): "
+        f"airway '{airway.config.name}' ({origin}): "
         f"{tree.num_branches} branches, generations 0-{gmax}"
     )
     fig.savefig(path, dpi=130)
@@ -86,7 +92,8 @@ def draw_tree(airway: Airway, path: str, tasks=tuple(NAMED_TASKS)) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", default="default", help=f"one of {', '.join(CASES)}")
+    ap.add_argument("--case", default="default",
+                    help=f"one of {', '.join(CASES)}, or an imported case file (.npz)")
     ap.add_argument("--seed", type=int, default=None, help="override the case's seed")
     ap.add_argument("--out", default="tree.png", help="picture to write")
     ap.add_argument("--mesh", default=None, help="also write the surface mesh (.stl/.obj/.ply)")
