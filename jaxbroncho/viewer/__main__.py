@@ -1,0 +1,3 @@
+from jaxbroncho.viewer.server import main
+
+main()
