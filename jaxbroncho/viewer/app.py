@@ -268,11 +268,14 @@ class ViewerApp:
         return self._say("playing")
 
     def _play(self) -> None:
-        while self._playing.is_set():
-            i = self.session.cursor + 1
-            if i >= len(self.session.states):
-                break
-            self.session.seek(i)
+        while True:
+            # The check and the move under the session's lock: a press that stops the
+            # playback can then never be followed by a move of the cursor.
+            with self.session.lock:
+                i = self.session.cursor + 1
+                if not self._playing.is_set() or i >= len(self.session.states):
+                    break
+                self.session.seek(i)
             self.refresh()
             time.sleep(1.0 / PLAY_FPS)
         self._playing.clear()

@@ -98,12 +98,13 @@ class Session:
       task: the first task (default ``env.config.task``).
 
     Thread-safe: viser calls its handlers from a thread pool, so every method
-    that changes the episode holds one lock.
+    that changes the episode holds ``lock`` (re-entrant; a caller may hold it
+    around a check and a change).
     """
 
     def __init__(self, env: BronchoEnv, seed: int = 0, task: str | None = None):
         self.env = env
-        self._lock = threading.RLock()
+        self.lock = threading.RLock()
 
         def reset(tasks, key):
             return env.replace(tasks=tasks).reset(key)
@@ -141,7 +142,7 @@ class Session:
     def reset(self, seed: int | None = None, key: np.ndarray | None = None) -> None:
         """A new episode: from ``key`` (2,) uint32, else from ``seed`` (default: the
         next seed after the current one)."""
-        with self._lock:
+        with self.lock:
             if key is None:
                 if seed is None:
                     seed = self.seed + 1
@@ -163,7 +164,7 @@ class Session:
         if isinstance(action, bool) or not isinstance(action, int | np.integer) or not (
                 0 <= action < NUM_ACTIONS):
             raise ValueError(f"action must be an int in [0, {NUM_ACTIONS}), got {action!r}")
-        with self._lock:
+        with self.lock:
             if self.done:
                 raise EpisodeOver(f"the episode has ended ({self.exit_name}): reset or undo")
             nxt = self._step(self.tasks, self.state, jnp.asarray(action, jnp.int32))
@@ -174,7 +175,7 @@ class Session:
 
     def undo(self) -> None:
         """Go back one step and forget the steps after it; ``ValueError`` at the reset."""
-        with self._lock:
+        with self.lock:
             if self.cursor == 0:
                 raise ValueError("nothing to undo: this is the episode's start")
             self.cursor -= 1
@@ -182,7 +183,7 @@ class Session:
 
     def seek(self, index: int) -> None:
         """Show the state after ``index`` steps (playback); later steps are kept."""
-        with self._lock:
+        with self.lock:
             if isinstance(index, bool) or not isinstance(index, int | np.integer) or not (
                     0 <= index < len(self.states)):
                 raise ValueError(f"step {index!r} is not in [0, {len(self.states) - 1}]")
@@ -195,7 +196,7 @@ class Session:
             raise ValueError(f"task must be a name such as UL5 or LUL:4, got {task!r}")
         task = task.strip()
         tasks = task_rows(self.env, task)
-        with self._lock:
+        with self.lock:
             self.tasks, self.task = tasks, task
             self._host_tasks()
             self.reset(self.seed)
@@ -245,7 +246,7 @@ class Session:
     # -- recording and playback ------------------------------------------------------
     def recording(self) -> Recording:
         """The episode up to the cursor as a ``Recording`` (Stage I format)."""
-        with self._lock:
+        with self.lock:
             states = self.states[: self.cursor + 1]
             actions = self.actions[: self.cursor]
         n = len(actions)
@@ -278,7 +279,7 @@ class Session:
         why = mismatch(rec.meta, self.env)
         if why:
             raise RecordingError(f"{name}: {why}")
-        with self._lock:
+        with self.lock:
             task, tasks = self.task, self.tasks
             if rec.meta["task"] != self.task:
                 try:
