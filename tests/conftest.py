@@ -54,6 +54,10 @@ GROUPS = {
     "tests/env/test_aea.py": "env-session",
     "tests/physics/test_physics.py": "physics",
     "tests/physics/test_chain_solve.py": "physics",
+    # The viewer's files share one jitted session and one viser server.
+    "tests/viewer/test_session.py": "viewer-session",
+    "tests/viewer/test_server.py": "viewer-session",
+    "tests/viewer/test_browser.py": "viewer-session",
 }
 HEAVIEST_FIRST = [
     "env-session",
@@ -61,6 +65,7 @@ HEAVIEST_FIRST = [
     "tests/agents/test_train.py",
     "tests/env/test_wrappers.py",
     "physics",
+    "viewer-session",
     "tests/agents/test_ppo_learns.py",
     "tests/render/test_render.py",
     "tests/agents/test_agent_networks.py",
