@@ -66,6 +66,7 @@ def bench_viewer(env, actions: int = 200, seed: int = 0, progress: bool = True,
     return {
         "what": "viewer",
         "case": env.airway.config.name,
+        "max_generation": int(env.airway.config.max_generation),
         "image_size": int(env.camera.height),
         "actions": int(len(ms)),
         "p50_ms": round(float(np.median(ms)), 2),
@@ -86,6 +87,10 @@ def main(argv=None) -> None:
     ap.add_argument("--task", default="UL5")
     ap.add_argument("--actions", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-generation", type=int, default=None, metavar="G",
+                    help="grow the case's tree to generation G only: the same robot, camera "
+                         "and step in a smaller grid (less memory; the default tree's env "
+                         "peaks near 6 GB while it builds)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
     args = ap.parse_args(argv)
     from jaxbroncho.agents.pipeline import use_compilation_cache
@@ -102,7 +107,16 @@ def main(argv=None) -> None:
 
     use_compilation_cache()
     quiet = args.json
-    airway = build_airway(cfg.case, progress=not quiet)
+    from jaxbroncho.airways import get_case
+
+    acfg = get_case(cfg.case)
+    if args.max_generation is not None:
+        try:
+            acfg = acfg.replace(name=f"{cfg.case}-g{args.max_generation}",
+                                max_generation=args.max_generation)
+        except ValueError as err:
+            raise SystemExit(f"viewer bench: {err}") from None
+    airway = build_airway(acfg, progress=not quiet)
     wall = surface_mesh(airway, 4, progress=not quiet)  # before the env, as the viewer does
     out = bench_viewer(BronchoEnv(cfg, airway=airway, progress=not quiet), args.actions,
                        args.seed, progress=not quiet, wall=wall)
