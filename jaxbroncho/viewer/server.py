@@ -138,8 +138,8 @@ def main(argv=None) -> None:
 
     use_compilation_cache()
     airway = build_airway(cfg.case)
-    # The mesh first: its SDF sampling's buffers are free again before the env's
-    # fields are built (one process then peaks near the env's own ~4 GB).
+    # The mesh first: its SDF sampling's buffers are free again before the env
+    # builds its fields, so that it does not add to the env's own peak.
     wall = surface_mesh(airway, args.mesh_factor)
     env = BronchoEnv(cfg, airway=airway)
     try:

@@ -127,3 +127,28 @@ def test_the_module_runs_from_the_command_line():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert out.stderr.strip().splitlines()[-1].startswith("viewer: unknown case 'nope'")
+
+
+def test_the_command_serves_until_interrupted(monkeypatch, capsys, viewer_env, small_airway,
+                                              session, tmp_path):
+    """``main`` end to end on the small env (its airway, env and compiled session stand in
+    for the case's): it serves on the port it prints, and stops on Ctrl-C."""
+    import jaxbroncho.airways
+    import jaxbroncho.env
+    import jaxbroncho.viewer.session
+
+    rec_path = tmp_path / "one.npz"
+    served = {}
+
+    def interrupt(_seconds):
+        port = int(capsys.readouterr().out.strip().rpartition(":")[2].split()[0])
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
+            served["status"] = r.status
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jaxbroncho.airways, "build_airway", lambda case: small_airway)
+    monkeypatch.setattr(jaxbroncho.env, "BronchoEnv", lambda cfg, airway: viewer_env)
+    monkeypatch.setattr(jaxbroncho.viewer.session, "Session", lambda env, seed: session)
+    monkeypatch.setattr(cli.time, "sleep", interrupt)
+    cli.main(["--task", "LUL:4", "--port", "0", "--recording", str(rec_path)])
+    assert served == {"status": 200}
