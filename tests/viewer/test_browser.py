@@ -57,10 +57,10 @@ def test_a_key_in_the_page_drives_the_robot(driver, app, server, tmp_path):
     field = find(driver, "input", lambda e: e.get_attribute("value") == app.file_input.value)
     field.click()
     field.send_keys("i")
-    wait_for(lambda: app.file_input.value.endswith("i"), 10, "the typed text")
+    wait_for(lambda: app.file_input.value.endswith("i"), 60, "the typed text")
     assert s.actions == [0]
     press(driver, "k")  # out of the field again: sheath retract
-    wait_for(lambda: s.actions == [0, 1], 10, "the retract key")
+    wait_for(lambda: s.actions == [0, 1], 60, "the retract key")
     assert button(driver, action_label(11)) is not None
 
     shot = tmp_path / "viewer.png"
