@@ -21,6 +21,7 @@ import sys
 import time
 
 from jaxbroncho.airways import CASES
+from jaxbroncho.airways.config import is_case_file
 
 
 def check_port(host: str, port: int) -> None:
@@ -49,7 +50,8 @@ def check_port(host: str, port: int) -> None:
 def parse(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m jaxbroncho.viewer",
                                  description=__doc__.splitlines()[0])
-    ap.add_argument("--case", default="default", help=f"airway case: {', '.join(CASES)}")
+    ap.add_argument("--case", default="default",
+                    help=f"airway case: {', '.join(CASES)}, or an imported case file (.npz)")
     ap.add_argument("--task", default="UL5", help="UL5, UR5, LL5 or LOBE:GEN[:RULE]")
     ap.add_argument("--port", type=int, default=8080, help="0: any free port")
     ap.add_argument("--host", default="127.0.0.1",
@@ -70,8 +72,9 @@ def validate(args):
     from jaxbroncho.env import RANDOM, EnvConfig
     from jaxbroncho.viewer.recording import Recording
 
-    if args.case not in CASES:
-        raise ValueError(f"unknown case {args.case!r}; known cases: {', '.join(CASES)}")
+    if not is_case_file(args.case) and args.case not in CASES:
+        raise ValueError(f"unknown case {args.case!r}; known cases: {', '.join(CASES)}, "
+                         "or the path of an imported case file (.npz)")
     if args.task == RANDOM:
         raise ValueError("--task random draws a target per reset; name one task "
                          "(UL5, UR5, LL5 or LOBE:GEN[:RULE])")

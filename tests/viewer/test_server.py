@@ -106,6 +106,22 @@ def _cli_error(capsys, argv):
     return err
 
 
+def test_an_imported_case_file_is_accepted(small_airway, tmp_path):
+    """``--case case.npz`` (``airways.load``'s output) passes the checks; a case
+    file that is not one is refused in one line."""
+    from jaxbroncho.airways.airway import save_case
+    from jaxbroncho.viewer.server import parse, validate
+
+    path = tmp_path / "mine.npz"
+    save_case(small_airway, str(path))
+    cfg, rec = validate(parse(["--case", str(path), "--task", "LUL:2", "--port", "0"]))
+    assert cfg.case == str(path) and rec is None
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="case file"):
+        validate(parse(["--case", str(junk), "--port", "0"]))
+
+
 def test_bad_command_lines_stop_with_one_line(capsys, tmp_path):
     assert "unknown case 'nope'; known cases: default" in _cli_error(capsys, ["--case", "nope"])
     assert "lobe 'XYZ' unknown" in _cli_error(capsys, ["--task", "XYZ:3"])
