@@ -60,6 +60,9 @@ def parse(argv=None):
                          "0 is the paper's reward)")
     ap.add_argument("--w-distance", type=float, default=None,
                     help="weight of the paper's r_d = -|tip - g_k|, 1/m (default 0)")
+    ap.add_argument("--recordings", nargs="+", default=None, metavar="NPZ",
+                    help="recorded episodes (python -m jaxbroncho.viewer) that come first "
+                         "in the stage I dataset")
     ap.add_argument("--max-actions", type=int, default=None, help="episode limit")
     ap.add_argument("--trials", type=int, default=None, help="evaluation trials (default 80)")
     ap.add_argument("--max-updates", type=int, default=None,
@@ -105,7 +108,15 @@ def build_config(args):
         top["w_distance"] = args.w_distance
     if args.trials is not None:
         top["eval_trials"] = args.trials
+    pre = {}
+    if args.recordings:
+        from jaxbroncho.viewer.recording import Recording
+
+        for path in args.recordings:
+            Recording.load(path)  # a clear error for a file that is not one
+        pre["recordings"] = tuple(args.recordings)
     cfg = cfg.replace(encoder=dataclasses.replace(cfg.encoder, **enc),
+                      pretrain=dataclasses.replace(cfg.pretrain, **pre),
                       ppo=dataclasses.replace(cfg.ppo, **ppo), **top)
     # The env's own checks (unknown case or task) before anything is built.
     EnvConfig(**cfg.env_settings())

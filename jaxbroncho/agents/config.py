@@ -80,6 +80,10 @@ class PretrainConfig:
     noise: probability of a random action in the collecting explorer [-].
     epochs_stage1, epochs_stage2: passes over the dataset (the paper: 50).
     batch: minibatch size; lr: Adam learning rate.
+    recordings: recorded episodes (``python -m jaxbroncho.viewer`` or
+      ``viewer.record``; ``.npz``) whose steps come first in the dataset, all of
+      them up to ``samples``; the explorer collects the rest (the paper's
+      stage I data were driven by hand).
     """
 
     samples: int = 4096
@@ -90,9 +94,14 @@ class PretrainConfig:
     epochs_stage2: int = 4
     batch: int = 64
     lr: float = 1e-3
+    recordings: tuple[str, ...] = ()
 
     def __post_init__(self):
         c = "PretrainConfig"
+        if not isinstance(self.recordings, tuple) or not all(
+                isinstance(r, str) and r.endswith(".npz") for r in self.recordings):
+            raise ValueError(f"{c}.recordings must be a tuple of .npz paths, "
+                             f"got {self.recordings!r}")
         _check(c, "samples", self.samples, 16, 10_000_000, int)
         _check(c, "collect_envs", self.collect_envs, 1, 65_536, int)
         _check(c, "episode_steps", self.episode_steps, 2, 100_000, int)

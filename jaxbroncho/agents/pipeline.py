@@ -73,6 +73,15 @@ def init_params(agent: Agent, cfg: TrainConfig, key):
     return jax.jit(lambda k: agent.init(k, frames, proprio, method=Agent.initialise))(key)
 
 
+def recordings_tag(paths) -> list[dict]:
+    """[{path, sha1}] of recorded episodes, so that a cached dataset is rebuilt
+    when the recordings it was made from change."""
+    import hashlib
+
+    return [{"path": str(q), "sha1": hashlib.sha1(Path(q).read_bytes()).hexdigest()}
+            for q in paths]
+
+
 def _committed(ts: TrainState) -> TrainState:
     """``ts`` committed to the device, as the PPO update's own outputs are. Leaves that
     are not (``jnp.zeros``, an optimiser's init, a restore) differ from them in
@@ -181,15 +190,30 @@ class Run:
 
     # -- stages I and II -------------------------------------------------------
     def dataset(self) -> Dataset:
-        path = self.logdir / "dataset.npz"
+        """The stage I dataset: the recorded episodes (``pretrain.recordings``, all
+        their steps in order, up to ``samples``), topped up by the noisy explorer;
+        ``LOGDIR/dataset.npz`` is reused while its size and recordings match."""
+        p = self.cfg.pretrain
+        path, made = self.logdir / "dataset.npz", self.logdir / "dataset.json"
+        tag = recordings_tag(p.recordings)
         if path.exists():
             data = Dataset.load(path)
-            if data.size == self.cfg.pretrain.samples:
+            saved = json.loads(made.read_text()).get("recordings", []) if made.exists() else []
+            if data.size == p.samples and saved == tag:
                 return data
-        p = self.cfg.pretrain
-        data = collect(self.env, p.samples, p.collect_envs, p.episode_steps, p.noise,
-                       jax.random.fold_in(self.key, 1), self.progress)
+
+        def explore(count: int) -> Dataset:
+            return collect(self.env, count, p.collect_envs, p.episode_steps, p.noise,
+                           jax.random.fold_in(self.key, 1), self.progress)
+
+        if p.recordings:
+            from jaxbroncho.viewer.recording import load_recordings, stage1_dataset
+
+            data = stage1_dataset(load_recordings(p.recordings, self.env), p.samples, explore)
+        else:
+            data = explore(p.samples)
         data.save(path)
+        made.write_text(json.dumps({"recordings": tag}, indent=1))
         return data
 
     def pretrain(self, stages=("1", "2")) -> tuple[dict, Normaliser, dict]:

@@ -102,6 +102,45 @@ def test_bad_arguments_stop_before_building(argv, match):
         train.main(argv)
 
 
+def test_recorded_episodes_come_first_in_the_stage1_dataset(tiny_run, tmp_path):
+    """``--recordings``: a recorded episode's steps are the dataset (it holds all
+    ``samples`` here, so nothing is collected); the cached dataset is reused while
+    the recording is the same and rebuilt when it changes; a file that is not a
+    recording stops the command before anything is built."""
+    import dataclasses
+
+    from jaxbroncho.viewer.recording import Recording, env_meta
+
+    cfg = tiny_run.cfg
+    n, size, p = cfg.pretrain.samples, cfg.image_size, 3 * cfg.n_backbone
+    rng = np.random.default_rng(0)
+
+    def record(fill):
+        rec = Recording(
+            frames=np.full((n, 3, size, size, 3), fill, np.uint8),
+            next_frame=np.full((n, size, size, 3), fill, np.uint8),
+            proprio=rng.normal(size=(n, p)).astype(np.float32),
+            actions=np.zeros(n, np.int32), backbone=np.zeros((n + 1, 4, 3), np.float32),
+            reward=np.zeros(n, np.float32), reset_key=np.array([0, 1], np.uint32),
+            meta={**env_meta(tiny_run.env), "task": cfg.task})
+        return rec.save(tmp_path / "hand.npz")
+
+    path = str(record(7))
+    run = tiny_run.at(tmp_path / "run")
+    run.cfg = cfg.replace(pretrain=dataclasses.replace(cfg.pretrain, recordings=(path,)))
+    data = run.dataset()
+    assert data.size == n and data.frames.min() == data.frames.max() == 7
+    assert json.loads((tmp_path / "run" / "dataset.json").read_text())["recordings"][0]["path"] \
+        == path
+    assert run.dataset().frames.max() == 7  # reused
+    record(9)
+    assert run.dataset().frames.max() == 9  # the recording changed: rebuilt
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"\x00" * 64)
+    with pytest.raises(SystemExit, match="recording"):
+        train.main(["--recordings", str(junk)])
+
+
 def test_unknown_preset_is_refused():
     with pytest.raises(SystemExit):
         train.main(["--config", "huge"])
