@@ -85,8 +85,10 @@ def test_save_load_and_play_through_the_gui(app, tmp_path):
     app.load_button.value = True
     assert app.status.startswith("loaded 3 steps") and app.session.cursor == 0
     app.play_button.value = True
+    # The playback thread moves the cursor, then redraws (the slider follows):
+    # wait for both, or a check between the two races it.
     deadline = time.time() + 10
-    while app.session.cursor < 3 and time.time() < deadline:
+    while (app.session.cursor < 3 or app.step_slider.value < 3) and time.time() < deadline:
         time.sleep(0.05)
     assert app.session.cursor == 3 and app.step_slider.value == 3
     app.step_slider.value = 1
