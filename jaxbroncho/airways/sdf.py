@@ -382,6 +382,36 @@ def _fold_bricks(acc, org, h, local, a, b, ra, rb, k, core, k_out):
     return np.asarray(out)[:n]
 
 
+def _brick_layout(shape, coarse_cells: np.ndarray, ref_cells: np.ndarray, dtype, max_bytes):
+    """The brick tables of a grid: coarse cells first in the pool, then each refined
+    cell's 8 fine bricks (octant order ``octs``).
+
+    Args:
+      shape: (3,) coarse cells per axis; coarse_cells (C, 3), ref_cells (R, 3) int.
+      dtype: the pool's sample type; max_bytes: the pool's limit (or None).
+    Returns:
+      table (shape) int32: a coarse cell's pool brick, -2 - r for refined cell r,
+      -1 for none; subtable (R, 2, 2, 2) int32: the fine bricks' pool indices;
+      octs (8, 3) int: the octant offsets.
+    Raises:
+      GridTooLarge: the pool would exceed ``max_bytes``.
+    """
+    n_coarse, n_ref = len(coarse_cells), len(ref_cells)
+    nbytes = (n_coarse + 8 * n_ref) * APRON**3 * np.dtype(dtype).itemsize
+    if max_bytes is not None and nbytes > max_bytes:
+        raise GridTooLarge(int(nbytes), int(max_bytes))
+    table = -np.ones(tuple(shape), np.int32)
+    table[tuple(coarse_cells.T)] = np.arange(n_coarse, dtype=np.int32)
+    table[tuple(ref_cells.T)] = -2 - np.arange(n_ref, dtype=np.int32)
+    subtable = (
+        (n_coarse + 8 * np.arange(n_ref, dtype=np.int32)[:, None] + np.arange(8))
+        .reshape(n_ref, 2, 2, 2)
+        .astype(np.int32)
+    )
+    octs = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
+    return table, subtable, octs
+
+
 def bake_capsules(
     caps: Capsules,
     spacing: float = 0.25e-3,
@@ -462,18 +492,7 @@ def bake_capsules(
     coarse_cells = np.argwhere(active & ~refined)
     ref_cells = np.argwhere(refined)
     n_coarse, n_ref = len(coarse_cells), len(ref_cells)
-    nbytes = (n_coarse + 8 * n_ref) * APRON**3 * np.dtype(dtype).itemsize
-    if max_bytes is not None and nbytes > max_bytes:
-        raise GridTooLarge(int(nbytes), int(max_bytes))
-    table = -np.ones(shape, np.int32)
-    table[tuple(coarse_cells.T)] = np.arange(n_coarse, dtype=np.int32)
-    table[tuple(ref_cells.T)] = -2 - np.arange(n_ref, dtype=np.int32)
-    octs = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
-    subtable = (
-        (n_coarse + 8 * np.arange(n_ref, dtype=np.int32)[:, None] + np.arange(8))
-        .reshape(n_ref, 2, 2, 2)
-        .astype(np.int32)
-    )
+    table, subtable, octs = _brick_layout(shape, coarse_cells, ref_cells, dtype, max_bytes)
     # World origin and spacing of every pool brick.
     brick_org = np.concatenate(
         [
@@ -575,18 +594,7 @@ def bake_dense(
     active = (bmin <= band + slack) & ~refined
     coarse_cells, ref_cells = np.argwhere(active), np.argwhere(refined)
     n_coarse, n_ref = len(coarse_cells), len(ref_cells)
-    nbytes = (n_coarse + 8 * n_ref) * APRON**3 * np.dtype(dtype).itemsize
-    if max_bytes is not None and nbytes > max_bytes:
-        raise GridTooLarge(int(nbytes), int(max_bytes))
-    table = -np.ones(nb, np.int32)
-    table[tuple(coarse_cells.T)] = np.arange(n_coarse, dtype=np.int32)
-    table[tuple(ref_cells.T)] = -2 - np.arange(n_ref, dtype=np.int32)
-    subtable = (
-        (n_coarse + 8 * np.arange(n_ref, dtype=np.int32)[:, None] + np.arange(8))
-        .reshape(n_ref, 2, 2, 2)
-        .astype(np.int32)
-    )
-    octs = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
+    table, subtable, octs = _brick_layout(nb, coarse_cells, ref_cells, dtype, max_bytes)
     # Lattice index of each pool brick's first sample, and its sample stride.
     first = np.concatenate([coarse_cells * span, (ref_cells[:, None] * span + octs * BRICK)
                             .reshape(-1, 3)]).astype(np.int64)
