@@ -137,6 +137,9 @@ class PPOConfig:
       episodes' states (``CachedAutoReset.restart_deepest``; a curriculum, a
       deviation from the paper; 0 = off). Evaluation always starts from
       resets, and the training success rate counts episodes from resets only.
+      Off by default: on UL5 at 0.125 the restarted episodes reached the
+      target 85-99% of the time while those from resets reached generation 1
+      (greedy), since the deepest states were soon those beside the target.
     """
 
     num_envs: int = 256
@@ -156,7 +159,7 @@ class PPOConfig:
     hidden: int = 256
     layers: int = 5
     mask_actions: bool = True
-    restart_share: float = 0.125
+    restart_share: float = 0.0
 
     def __post_init__(self):
         c = "PPOConfig"
