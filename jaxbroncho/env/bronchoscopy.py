@@ -240,19 +240,18 @@ class BronchoEnv(Env):
         the robot, frames, task, stiffness and path branch kept, the episode's
         counters (actions, travel, force statistics, exit) started afresh and
         ``restarted`` set. For a training curriculum that restarts episodes
-        deep in the airway (``CachedAutoReset.restart_deepest``)."""
+        deep in the airway (``CachedAutoReset.restart_deepest``). The
+        observation is the state's own: robot, frames and branch are kept."""
         es: EnvState = state.pipeline_state
         zero = jnp.zeros((), es.travel.dtype)
         es = es.replace(steps=jnp.zeros_like(es.steps), travel=zero, force_max=zero,
                         force_sum=zero, reason=jnp.asarray(EXIT_NONE, jnp.int32),
                         last_action=jnp.asarray(-1, jnp.int32), restarted=jnp.ones((), bool))
-        model = self.robot_model(es.stiffness)
         info = dict(state.info)
         info.update(truncation=zero, action_clipped=zero, terms=self._zero_terms())
         return state.replace(
-            pipeline_state=es, obs=self._obs(model, es), reward=zero, done=zero,
-            metrics=self._metrics(es, es.robot, zero, es.robot.converged, es.brightness),
-            info=info)
+            pipeline_state=es, reward=zero, done=zero, info=info,
+            metrics=self._metrics(es, es.robot, zero, es.robot.converged, es.brightness))
 
     def depth(self, state: State) -> jax.Array:
         """() float, m: how far along its reference path an episode's tip is: the

@@ -45,7 +45,7 @@ class EnvConfig:
         sampled at every reset among ``random_generations`` x ``random_lobes``).
       random_generations: inclusive generation range of random targets.
       random_lobes: lobes of random targets.
-    Reward (paper Eq. 1-5, and one term of ours):
+    Reward (paper Eq. 1-5, and two terms of ours):
     R = w_distance * r_d + w_angle * r_a + w_progress * r_p + w_stall * r_s + r_b + r_g.
       w_distance: weight of r_d = -||tip - g_k|| [1/m].
       w_angle: weight of r_a = -(exp(angle / pi) - 1) [-].

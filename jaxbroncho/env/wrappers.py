@@ -178,14 +178,10 @@ class CachedAutoReset(Wrapper):
             keep = jnp.reshape(use, use.shape + (1,) * (new.ndim - 1))
             return old.at[dst].set(jnp.where(keep, new, old[dst]))
 
+        out = jax.tree.map(put, base, fresh)
         info = dict(state.info)
-        info.update({k: jax.tree.map(put, state.info[k], fresh.info[k]) for k in env_keys})
-        out = state.replace(
-            pipeline_state=jax.tree.map(put, state.pipeline_state, fresh.pipeline_state),
-            obs=jax.tree.map(put, state.obs, fresh.obs),
-            reward=put(state.reward, fresh.reward), done=put(state.done, fresh.done),
-            metrics=jax.tree.map(put, state.metrics, fresh.metrics), info=info)
-        return out, replaced
+        info.update(out.info)  # the cached first states and finals are untouched
+        return out.replace(info=info), replaced
 
     def step(self, state: State, action: jax.Array) -> State:
         """action: (B,) int."""
