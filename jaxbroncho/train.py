@@ -49,9 +49,12 @@ def parse(argv=None):
     ap.add_argument("--no-action-mask", action="store_true",
                     help="let the policy take actions spent at a limit (clipped no-ops), "
                          "as the paper's agent may")
+    ap.add_argument("--no-head-proprio", action="store_true",
+                    help="the actor and critic read the encoder's state alone, as the "
+                         "paper's (default: also the backbone and the actuation)")
     ap.add_argument("--restart-share", type=float, default=None,
-                    help="share of the envs restarted at each update from the deepest "
-                         "running episodes (a curriculum; 0 = off)")
+                    help="share of the envs whose next episode starts from a copy of a "
+                         "running one, spread over the path branches (a curriculum; 0 = off)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
@@ -94,6 +97,8 @@ def build_config(args):
         ppo["freeze_encoder"] = False
     if args.no_action_mask:
         ppo["mask_actions"] = False
+    if args.no_head_proprio:
+        ppo["head_proprio"] = False
     if args.restart_share is not None:
         ppo["restart_share"] = args.restart_share
     if args.seed is not None:
@@ -179,6 +184,8 @@ def run(args) -> dict:
         params, env_steps = ts.params, int(ts.env_steps)
         if int(ts.update) < cfg.ppo.updates:
             out.update(stopped_at_update=int(ts.update), updates=cfg.ppo.updates)
+        del ts  # the training envs' states, and below the compiled update, before
+        job.release()  # the evaluation builds its own (the 12 GB budget)
     elif stage == "eval":
         try:
             params, norm, env_steps = job.load_agent()

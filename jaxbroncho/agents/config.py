@@ -132,14 +132,23 @@ class PPOConfig:
       deviation from the paper, which does not say. Without it the LL5 policy
       spent 98% of its greedy steps on two saturated actions, clipped no-ops
       (docs/agents.md).
-    restart_share: the share of the environments whose running episodes are
-      cut before each rollout and restarted from copies of the deepest running
-      episodes' states (``CachedAutoReset.restart_deepest``; a curriculum, a
-      deviation from the paper; 0 = off). Evaluation always starts from
-      resets, and the training success rate counts episodes from resets only.
-      Off by default: on UL5 at 0.125 the restarted episodes reached the
-      target 85-99% of the time while those from resets reached generation 1
-      (greedy), since the deepest states were soon those beside the target.
+    head_proprio: the actor and critic read, beside the encoder's state s, the
+      normalised backbone (3 n) and the actuation scaled onto its limits (6;
+      env obs ``actuation``), a deviation from the paper, whose heads read s
+      alone. Never for the w/o P ablation (``modality='vision'``), which sees
+      no proprioception. The frozen encoder's 64-d state reconstructs the
+      backbone to an RMS of about 0.08 of its spread (stage II), millimetres
+      where a fifth-generation branch is 2-4 mm wide.
+    restart_share: the share of the environments whose next episode, after
+      each refresh, starts from a restarted copy of a running episode's state
+      instead of a reset, the sources spread evenly over the path branches the
+      running episodes are in (``CachedAutoReset.restart_spread``; a
+      curriculum, a deviation from the paper; 0 = off). No running episode is
+      cut. Evaluation always starts from resets, and the training success rate
+      counts episodes from resets only. (The first form, at 0.125 on UL5,
+      cut random episodes and restarted them from the deepest: the restarted
+      episodes then reached the target 85-99% of the time, those from resets
+      generation 1, docs/log/agents.md.)
     """
 
     num_envs: int = 256
@@ -159,6 +168,7 @@ class PPOConfig:
     hidden: int = 256
     layers: int = 5
     mask_actions: bool = True
+    head_proprio: bool = True
     restart_share: float = 0.0
 
     def __post_init__(self):
@@ -179,7 +189,7 @@ class PPOConfig:
         _check(c, "c2", self.c2, 0.0, 100.0)
         _check(c, "lr", self.lr, 1e-8, 1.0)
         _check(c, "encoder_lr", self.encoder_lr, 0.0, 1.0)
-        for name in ("freeze_encoder", "mask_actions"):
+        for name in ("freeze_encoder", "mask_actions", "head_proprio"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{c}.{name} must be a bool, got {getattr(self, name)!r}")
         _check(c, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
@@ -311,8 +321,9 @@ def from_dict(d: dict) -> TrainConfig:
     # Runs saved before the progress term trained on the paper's reward alone.
     d.setdefault("w_progress", 0.0)
     d.setdefault("w_stall", 0.0)  # and before the stall cost without it
-    # ... and before the action mask and the restarts without them.
-    d["ppo"] = {"mask_actions": False, "restart_share": 0.0, **d["ppo"]}
+    # ... and before the action mask, the restarts and the heads' proprioception
+    # without them.
+    d["ppo"] = {"mask_actions": False, "restart_share": 0.0, "head_proprio": False, **d["ppo"]}
     return TrainConfig(
         **{k: v for k, v in d.items() if k not in ("encoder", "pretrain", "ppo")},
         encoder=EncoderConfig(**tup(d["encoder"])),

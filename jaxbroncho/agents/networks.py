@@ -286,6 +286,9 @@ class Agent(nn.Module):
     # Leave out the actions the observation's ``action_mask`` marks as spent
     # (``ppo.policy_apply``); read by the PPO functions, not by ``heads``.
     mask_actions: bool = False
+    # Width of the inputs the actor and critic read beside s (``ppo.head_inputs``:
+    # the normalised backbone and the actuation, 3 n + 6; 0 = s alone).
+    head_extras: int = 0
 
     def setup(self):
         self.encoder = Encoder(self.cfg, self.image_size, self.proprio_size)
@@ -293,14 +296,17 @@ class Agent(nn.Module):
         self.critic = MLP(self.hidden, self.layers, 1)
 
     def __call__(self, frames, proprio):
-        return self.heads(self.encode(frames, proprio))
+        s = self.encode(frames, proprio)
+        if self.head_extras:  # shapes only: ``ppo.head_inputs`` gives the real ones
+            s = jnp.concatenate([s, jnp.zeros(s.shape[:-1] + (self.head_extras,), s.dtype)], -1)
+        return self.heads(s)
 
     def encode(self, frames, proprio):
         """The state s (B, state_size) the actor and critic see."""
         return self.encoder(frames, proprio)
 
     def heads(self, s):
-        """(logits (B, 12), value (B,)) of states s (B, state_size)."""
+        """(logits (B, 12), value (B,)) of head inputs s (B, state_size + head_extras)."""
         return self.actor(s), self.critic(s)[..., 0]
 
     def stage1(self, frames, proprio):

@@ -60,9 +60,17 @@ def make_env(cfg: TrainConfig, airway=None, progress: bool = True):
     return BronchoEnv(EnvConfig(**cfg.env_settings()), airway=airway, progress=progress)
 
 
+def head_extras(cfg: TrainConfig) -> int:
+    """Width of what the actor and critic read beside s (``PPOConfig.head_proprio``:
+    the backbone and the actuation, 3 n + 6; none for the w/o P ablation)."""
+    seen = cfg.ppo.head_proprio and cfg.encoder.modality != "vision"
+    return 3 * cfg.n_backbone + 6 if seen else 0
+
+
 def make_agent(cfg: TrainConfig) -> Agent:
     return Agent(cfg.encoder, cfg.image_size, 3 * cfg.n_backbone, hidden=cfg.ppo.hidden,
-                 layers=cfg.ppo.layers, mask_actions=cfg.ppo.mask_actions)
+                 layers=cfg.ppo.layers, mask_actions=cfg.ppo.mask_actions,
+                 head_extras=head_extras(cfg))
 
 
 def init_params(agent: Agent, cfg: TrainConfig, key):
@@ -183,6 +191,12 @@ class Run:
         other.logdir.mkdir(parents=True, exist_ok=True)
         return other
 
+    def release(self) -> None:
+        """Drop the compiled programs (the PPO update, the resets) and jax's caches,
+        so that their buffers and constants are freed before an evaluation."""
+        self._compiled.clear()
+        jax.clear_caches()
+
     def _jit(self, name: str, make):
         if name not in self._compiled:
             self._compiled[name] = jax.jit(make())
@@ -255,13 +269,21 @@ class Run:
         path = (self.logdir / "encoder").absolute()
         if not path.exists():
             return None
-        template = {"params": init_params(self.agent, self.cfg, jax.random.PRNGKey(0)),
-                    "norm": Normaliser(jnp.zeros(3 * self.cfg.n_backbone),
-                                       jnp.ones(3 * self.cfg.n_backbone))}
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        # The encoder's weights come from the folder; the actor and critic are
+        # initialised as ``pretrain`` initialises them (same key: stages I and II
+        # do not train them), so a folder saved with heads of another input
+        # width (``PPOConfig.head_proprio``) serves too.
+        fresh = init_params(self.agent, self.cfg, jax.random.fold_in(self.key, 2))
         with ocp.StandardCheckpointer() as c:
-            out = c.restore(path, abstract)
-        return out["params"], out["norm"]
+            out = c.restore(path)  # as saved; checked against this config below
+        enc, saved = fresh["params"]["encoder"], out["params"]["params"]["encoder"]
+        if jax.tree.structure(enc) != jax.tree.structure(saved) or any(
+                jax.tree.leaves(jax.tree.map(lambda a, b: a.shape != b.shape, enc, saved))):
+            raise ValueError(f"{path} holds an encoder of another configuration")
+        params = {**fresh, "params": {**fresh["params"], "encoder": jax.tree.map(
+            lambda a, b: jnp.asarray(b, a.dtype), enc, saved)}}
+        norm = Normaliser(**{k: jnp.asarray(v, jnp.float32) for k, v in out["norm"].items()})
+        return params, norm
 
     # -- stage III -------------------------------------------------------------
     def wrapper(self):

@@ -90,17 +90,36 @@ def policy_apply(agent: Agent, params, norm: Normaliser, obs: dict):
     return masked(logits, action_mask(agent, obs)), value
 
 
+# Bound on the normalised backbone the heads read: a coordinate that hardly moved
+# in the stage I data (std floored at 1e-3) must not blow up their input.
+EXTRA_CLIP = 10.0
+
+
+def head_inputs(agent: Agent, norm: Normaliser, obs: dict, s):
+    """What the actor and critic read: s (B, state_size), with ``agent.head_extras``
+    the normalised backbone (B, 3 n; clipped to +-``EXTRA_CLIP``) and the scaled
+    actuation (B, 6; obs ``actuation``) after it."""
+    if not agent.head_extras:
+        return s
+    extra = [jnp.clip(norm(obs["proprio"]), -EXTRA_CLIP, EXTRA_CLIP), obs["actuation"]]
+    out = jnp.concatenate([s, *extra], axis=-1)
+    chex.assert_shape(out, (s.shape[0], s.shape[1] + agent.head_extras))
+    return out
+
+
 def encode_apply(agent: Agent, params, norm: Normaliser, obs: dict):
-    """The states s (B, state_size) of a batched observation dict."""
+    """The actor's and critic's inputs (B, state_size + head_extras) of a batched
+    observation dict: the encoder's states s, then ``head_inputs``' extras."""
     frames, proprio = obs["pixels/frames"], obs["proprio"]
     size = agent.image_size
     chex.assert_shape(frames, (None, 3, size, size, 3))
     chex.assert_shape(proprio, (frames.shape[0], agent.proprio_size))
-    return agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]), method=Agent.encode)
+    s = agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]), method=Agent.encode)
+    return head_inputs(agent, norm, obs, s)
 
 
 def heads_apply(agent: Agent, params, s):
-    """(logits (B, 12), value (B,)) of states s (B, state_size)."""
+    """(logits (B, 12), value (B,)) of head inputs s (B, state_size + head_extras)."""
     return agent.apply(params, s, method=Agent.heads)
 
 
@@ -131,8 +150,8 @@ def gae(reward, value, done, truncation, v_final, last_value, gamma, lam):
 def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig):
     """The PPO loss of one minibatch; (() loss, parts dict).
 
-    batch: obs (dict of (M, ...)) or, for a frozen encoder, state (M, state_size)
-    (the rollout's encoded states) and, if the agent masks, mask (M, 12) bool;
+    batch: obs (dict of (M, ...)) or, for a frozen encoder, state (M, state_size +
+    head_extras) (the rollout's head inputs) and, if the agent masks, mask (M, 12) bool;
     action (M,) int, logp (M,) old log-probs, adv (M,) raw advantages, target
     (M,) value targets.
     """
@@ -162,7 +181,7 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
 
     ``wrapper`` is the batched auto-reset env (``env.wrappers.CachedAutoReset``:
     ``step(state, action (B,))``, ``refresh(state, key)`` and, with
-    ``cfg.restart_share``, ``restart_deepest(state, key, count)``).
+    ``cfg.restart_share``, ``restart_spread(state, key, count)``).
     Returns ``update(ts) -> (ts, metrics)`` with per-update scalars: the
     mean loss parts, ``rollout/reward`` (mean per step), and over the episodes
     from a reset that ended in this rollout ``episodes``, ``success`` (count),
@@ -249,11 +268,9 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
     def update(ts: TrainState):
         key, k_refresh, k_roll, k_sgd = jax.random.split(ts.key, 4)
         es = wrapper.refresh(ts.env_state, k_refresh)
-        ep_return = ts.ep_return
-        if restarts:  # the cut episodes' returns are not counted
-            es, cut = wrapper.restart_deepest(es, jax.random.fold_in(k_refresh, 1), restarts)
-            ep_return = jnp.where(cut, 0.0, ep_return)
-        carry = (ts.params, ts.norm, es, k_roll, ep_return)
+        if restarts:
+            es = wrapper.restart_spread(es, jax.random.fold_in(k_refresh, 1), restarts)
+        carry = (ts.params, ts.norm, es, k_roll, ts.ep_return)
         (_, _, es, _, ep_ret), (tr, stats) = jax.lax.scan(rollout_step, carry, None, length=T)
         last_value = policy_apply(agent, ts.params, ts.norm, es.obs)[1]
         adv, target = gae(tr["reward"], tr["value"], tr["done"], tr["trunc"], tr["v_final"],

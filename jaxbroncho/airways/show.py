@@ -98,7 +98,10 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="tree.png", help="picture to write")
     ap.add_argument("--mesh", default=None, help="also write the surface mesh (.stl/.obj/.ply)")
     args = ap.parse_args(argv)
-    cfg = get_case(args.case) if args.seed is None else get_case(args.case, seed=args.seed)
+    try:
+        cfg = get_case(args.case) if args.seed is None else get_case(args.case, seed=args.seed)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"airways.show: {err}") from None
     if args.mesh:
         from jaxbroncho.airways.mesh import MESH_FORMATS
 

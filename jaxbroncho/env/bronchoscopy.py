@@ -36,7 +36,6 @@ from jaxbroncho.env.config import (
 )
 from jaxbroncho.env.reward import (
     locate,
-    project_on_path,
     remaining_path,
     reward_and_exit,
     safe_norm,
@@ -179,6 +178,7 @@ class BronchoEnv(Env):
             "pixels/frames": (3, c.height, c.width, 3),
             "proprio": (3 * self.config.n_backbone,),
             "action_mask": (NUM_ACTIONS,),
+            "actuation": (6,),
         }
 
     @property
@@ -240,7 +240,7 @@ class BronchoEnv(Env):
         the robot, frames, task, stiffness and path branch kept, the episode's
         counters (actions, travel, force statistics, exit) started afresh and
         ``restarted`` set. For a training curriculum that restarts episodes
-        deep in the airway (``CachedAutoReset.restart_deepest``). The
+        deep in the airway (``CachedAutoReset.restart_spread``). The
         observation is the state's own: robot, frames and branch are kept."""
         es: EnvState = state.pipeline_state
         zero = jnp.zeros((), es.travel.dtype)
@@ -253,14 +253,15 @@ class BronchoEnv(Env):
             pipeline_state=es, reward=zero, done=zero, info=info,
             metrics=self._metrics(es, es.robot, zero, es.robot.converged, es.brightness))
 
-    def depth(self, state: State) -> jax.Array:
-        """() float, m: how far along its reference path an episode's tip is: the
-        arc length of its projection on branches k and k + 1 (``project_on_path``),
-        for ranking states."""
-        es: EnvState = state.pipeline_state
-        tip = physics.tip_pose(self.robot_model(es.stiffness), es.robot)[0]
-        t = self.tasks
-        return project_on_path(t.lines[es.task], t.num[es.task], tip, es.k)[2]
+    @property
+    def max_path_branches(self) -> int:
+        """The most branches any reference path has (static; ``path_branch`` < it)."""
+        return int(self.tasks.lines.shape[1])
+
+    def path_branch(self, state: State) -> jax.Array:
+        """() int32: the branch of its reference path an episode's tip is in (0 =
+        the trachea), for spreading restarts over depth."""
+        return state.pipeline_state.k.astype(jnp.int32)
 
     def draw_task(self, key: jax.Array) -> jax.Array:
         """() int32: the task row of a reset, from its key: uniform over the rows
@@ -433,7 +434,16 @@ class BronchoEnv(Env):
             "pixels/frames": es.frames,
             "proprio": jnp.where(jnp.isfinite(proprio), proprio, 0.0),
             "action_mask": self.action_mask(model, es),
+            "actuation": self.actuation_obs(model, es.robot.actuation),
         }
+
+    @staticmethod
+    def actuation_obs(model: physics.RobotModel, act: physics.Actuation) -> jax.Array:
+        """(6,) float32: the actuation (``Actuation.vector`` layout: insertion,
+        sheath bends, extension, endoscope bends) scaled from [act_lo, act_hi]
+        onto [-1, 1], what the robot's motor encoders report."""
+        lo, hi = model.act_lo, model.act_hi
+        return (2.0 * (act.vector - lo) / (hi - lo) - 1.0).astype(jnp.float32)
 
     def _metrics(self, es: EnvState, robot, f_now, converged, brightness) -> dict:
         steps = jnp.maximum(es.steps, 1)

@@ -27,7 +27,8 @@ class BronchoVectorEnv(VectorEnv):
 
     Observation: Dict(frames: Box(0, 255, (3, H, W, 3), uint8), proprio:
     Box(-inf, inf, (3 n,), float32), action_mask: MultiBinary(12), 1 where
-    the action is not spent at a limit); action: Discrete(12) per sub-env.
+    the action is not spent at a limit; actuation: Box(-1, 1, (6,), float32),
+    the actuation scaled onto its limits); action: Discrete(12) per sub-env.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -43,6 +44,7 @@ class BronchoVectorEnv(VectorEnv):
                 "frames": gym.spaces.Box(0, 255, shapes["pixels/frames"], np.uint8),
                 "proprio": gym.spaces.Box(-np.inf, np.inf, shapes["proprio"], np.float32),
                 "action_mask": gym.spaces.MultiBinary(NUM_ACTIONS),
+                "actuation": gym.spaces.Box(-1.0, 1.0, shapes["actuation"], np.float32),
             }
         )
         self.single_action_space = gym.spaces.Discrete(NUM_ACTIONS)
@@ -62,6 +64,7 @@ class BronchoVectorEnv(VectorEnv):
             "frames": np.asarray(obs["pixels/frames"]),
             "proprio": np.asarray(obs["proprio"], np.float32),
             "action_mask": np.asarray(obs["action_mask"], np.int8),
+            "actuation": np.asarray(obs["actuation"], np.float32),
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -141,47 +141,45 @@ class CachedAutoReset(Wrapper):
         info.update({FIRST_PIPELINE_STATE: first.pipeline_state, FIRST_OBS: first.obs})
         return state.replace(info=info)
 
-    def restart_deepest(self, state: State, rng: jax.Array, count: int) -> tuple[State, jax.Array]:
-        """Cut ``count`` running episodes, drawn at random, and restart them from
-        the states of the ``count`` running episodes deepest along their paths
-        (a training curriculum in the spirit of Go-Explore: the hard end of the
-        path is practised without walking to it every time).
+    def restart_spread(self, state: State, rng: jax.Array, count: int) -> State:
+        """Replace ``count`` stored first states, in slots drawn at random, with
+        restarted copies of running episodes spread over the depths reached (a
+        training curriculum in the spirit of Go-Explore: the far parts of the
+        path are practised without walking to them every time).
 
-        The sources are the ``count`` environments of largest ``env.depth`` (m
-        along the path); each is copied by ``env.restart`` (same robot and
-        frames, fresh episode counters, ``restarted`` set) into a target slot;
-        the sources run on as they were. A target whose source is itself is
-        left alone. Call it between rollouts: a cut episode's last transition
-        then bootstraps from V of its last observation, as a truncation would.
+        Each copy's source is drawn in two steps: a path branch uniformly among
+        those the running episodes are in (``env.path_branch``), then an episode
+        in it uniformly; so every branch reached gets the same share, however
+        few episodes got there. The copy is ``env.restart`` of the source (same
+        robot and frames, fresh episode counters, ``restarted`` set); it starts
+        where that slot's episode next finishes. No running episode is cut, and
+        the batch's running states are untouched. Call it after ``refresh``.
 
         state: the batched state; rng: one PRNG key; count: static int in [0, B].
-        Returns (state, (B,) bool: the environments restarted).
         """
         batch = state.done.shape[0]
         if not 0 <= count <= batch:
-            raise ValueError(f"restart_deepest: count = {count} must be in [0, {batch}]")
+            raise ValueError(f"restart_spread: count = {count} must be in [0, {batch}]")
         if count == 0:
-            return state, jnp.zeros(batch, bool)
-        k_tie, k_slot = jax.random.split(rng)
-        depth = jax.vmap(self.env.depth)(state)
-        # A tiny random tie-break, so that equal depths do not always favour low indices.
-        depth = depth + 1e-6 * jax.random.uniform(k_tie, depth.shape)
-        _, src = jax.lax.top_k(depth, count)
+            return state
+        k_bin, k_src, k_slot = jax.random.split(rng, 3)
+        branch = jax.vmap(self.env.path_branch)(state)  # (B,) int
+        bins = jnp.arange(self.env.max_path_branches)
+        present = jnp.any(branch[:, None] == bins[None], axis=0)
+        chosen = jax.random.categorical(k_bin, jnp.where(present, 0.0, -jnp.inf), shape=(count,))
+        src = jax.random.categorical(
+            k_src, jnp.where(branch[None] == chosen[:, None], 0.0, -jnp.inf))  # (count,)
         dst = jax.random.permutation(k_slot, batch)[:count]
         env_keys = [k for k in state.info if k not in CACHED_INFO_KEYS]
         base = state.replace(info={k: state.info[k] for k in env_keys})
-        fresh = jax.vmap(self.env.restart)(jax.tree.map(lambda x: x[src], base))
-        use = src != dst
-        replaced = jnp.zeros(batch, bool).at[dst].set(use)
-
-        def put(old, new):
-            keep = jnp.reshape(use, use.shape + (1,) * (new.ndim - 1))
-            return old.at[dst].set(jnp.where(keep, new, old[dst]))
-
-        out = jax.tree.map(put, base, fresh)
+        copies = jax.vmap(self.env.restart)(jax.tree.map(lambda x: x[src], base))
         info = dict(state.info)
-        info.update(out.info)  # the cached first states and finals are untouched
-        return out.replace(info=info), replaced
+        info[FIRST_PIPELINE_STATE] = jax.tree.map(
+            lambda old, new: old.at[dst].set(new), info[FIRST_PIPELINE_STATE],
+            copies.pipeline_state)
+        info[FIRST_OBS] = jax.tree.map(lambda old, new: old.at[dst].set(new), info[FIRST_OBS],
+                                       copies.obs)
+        return state.replace(info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
         """action: (B,) int."""

@@ -1,5 +1,5 @@
 """A toy corridor with the bronchoscopy env's interface (frames + proprio observations,
-12 actions, ``episode/success`` metrics, truncation, ``action_mask``, ``depth`` and
+12 actions, ``episode/success`` metrics, truncation, ``action_mask``, ``path_branch`` and
 ``restart``), for tests of the learning machinery (PPO, DQNN) that must not wait for
 the real env's compilation."""
 
@@ -55,8 +55,12 @@ class Corridor(Env):
                              done=(success | timeout).astype(jnp.float32),
                              metrics=self._metrics(ps), info=info)
 
-    def depth(self, state):
-        return state.pipeline_state["x"].astype(jnp.float32)
+    @property
+    def max_path_branches(self):
+        return self.goal + 1
+
+    def path_branch(self, state):  # each cell of the corridor a "branch"
+        return state.pipeline_state["x"]
 
     def restart(self, state):
         ps = dict(state.pipeline_state, t=jnp.zeros((), jnp.int32),

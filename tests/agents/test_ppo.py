@@ -8,7 +8,7 @@ from jaxbroncho.agents.config import PPOConfig, preset
 from jaxbroncho.agents.data import Normaliser
 from jaxbroncho.agents.networks import NUM_ACTIONS, Agent
 from jaxbroncho.agents.pipeline import init_params
-from jaxbroncho.agents.ppo import gae, policy_apply, ppo_loss
+from jaxbroncho.agents.ppo import EXTRA_CLIP, encode_apply, gae, policy_apply, ppo_loss
 
 
 def gae_loop(r, v, done, trunc, v_final, last, gamma, lam):
@@ -132,3 +132,33 @@ def test_masked_policy_and_loss_by_hand():
         np.testing.assert_allclose(float(parts["loss/policy"]), policy, rtol=1e-4, atol=1e-6)
         np.testing.assert_allclose(float(parts["loss/entropy"]), entropy, rtol=1e-4)
         assert np.isfinite(float(parts["loss/entropy"]))
+
+
+def test_heads_read_the_backbone_and_the_actuation():
+    """With ``head_extras`` the actor and critic read s, then the normalised
+    backbone (clipped) and the actuation, in that order: the heads' input is that
+    concatenation exactly, and the policy moves with the actuation alone."""
+    cfg = preset("tiny")
+    p = 3 * cfg.n_backbone
+    agent = Agent(cfg.encoder, cfg.image_size, p, 16, 2, head_extras=p + 6)
+    params = init_params(agent, cfg, jax.random.PRNGKey(4))
+    assert params["params"]["actor"]["Dense_0"]["kernel"].shape[0] == (
+        cfg.encoder.state_size + p + 6)
+    rng = np.random.default_rng(3)
+    n = 4
+    proprio = rng.normal(size=(n, p)).astype(np.float32)
+    proprio[0, 0] = 50.0  # beyond the clip after normalising
+    obs = {"pixels/frames": jnp.asarray(rng.integers(0, 255, (n, 3, 16, 16, 3)), jnp.uint8),
+           "proprio": jnp.asarray(proprio),
+           "actuation": jnp.asarray(rng.uniform(-1, 1, (n, 6)), jnp.float32)}
+    norm = Normaliser(jnp.full(p, 0.5), jnp.full(p, 2.0))
+    x = np.asarray(encode_apply(agent, params, norm, obs))
+    s = np.asarray(agent.apply(params, obs["pixels/frames"], norm(obs["proprio"]),
+                               method=Agent.encode))
+    want = np.concatenate([s, np.clip((proprio - 0.5) / 2.0, -EXTRA_CLIP, EXTRA_CLIP),
+                           np.asarray(obs["actuation"])], -1)
+    np.testing.assert_allclose(x, want, rtol=1e-6)
+    assert x[0, s.shape[1]] == EXTRA_CLIP
+    logits, _ = policy_apply(agent, params, norm, obs)
+    moved, _ = policy_apply(agent, params, norm, {**obs, "actuation": -obs["actuation"]})
+    assert not np.allclose(np.asarray(logits), np.asarray(moved))

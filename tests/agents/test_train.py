@@ -1,7 +1,9 @@
 """The pipeline in the real env (tiny config): stages, checkpoints, exact resume, evaluation,
 and the command's checks of bad input."""
 
+import copy
 import csv
+import dataclasses
 import json
 
 import jax
@@ -11,6 +13,7 @@ import pytest
 from jaxbroncho import train
 from jaxbroncho.agents import checkpoint as ckpt
 from jaxbroncho.agents.evaluation import Evaluator
+from jaxbroncho.agents.pipeline import make_agent
 
 
 def test_pretraining_lowers_the_losses(pretrained, tiny_run):
@@ -29,6 +32,17 @@ def test_pretraining_lowers_the_losses(pretrained, tiny_run):
     loaded = tiny_run.load_encoder()
     assert loaded is not None
     same = jax.tree.map(np.array_equal, loaded[0], pretrained[0])
+    assert all(jax.tree.leaves(same))
+    # A run whose heads read s alone (another input width) takes the same encoder.
+    cfg = tiny_run.cfg
+    assert cfg.ppo.head_proprio
+    narrow = copy.copy(tiny_run)
+    narrow.cfg = cfg.replace(ppo=dataclasses.replace(cfg.ppo, head_proprio=False))
+    narrow.agent = make_agent(narrow.cfg)
+    params, _ = narrow.load_encoder()
+    assert params["params"]["actor"]["Dense_0"]["kernel"].shape[0] == cfg.encoder.state_size
+    same = jax.tree.map(np.array_equal, params["params"]["encoder"],
+                        pretrained[0]["params"]["encoder"])
     assert all(jax.tree.leaves(same))
 
 

@@ -166,6 +166,10 @@ def test_case_file_round_trip_and_case_option(hand_airway, tmp_path):
         "trachea_diameter_mm"]
     with pytest.raises(ValueError, match="imported.*cannot be overridden"):
         get_case(path, seed=3)
+    from jaxbroncho.airways.show import main as show_main
+
+    with pytest.raises(SystemExit, match="^airways.show: .*imported.*cannot be overridden"):
+        show_main(["--case", path, "--seed", "3", "--out", str(tmp_path / "t.png")])
     from jaxbroncho.env.config import EnvConfig
 
     assert EnvConfig(case=path, task="LUL:2").case == path

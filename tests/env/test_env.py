@@ -282,6 +282,13 @@ def test_observed_action_mask(env, jitted, first_state, prior_env):
     assert np.flatnonzero(~masks[3]).tolist() == [1]
     es = s.pipeline_state
     model = env.robot_model(es.stiffness)
+    # The observed actuation: the insertion at its minimum reads -1, and every
+    # value is the actuation scaled from [act_lo, act_hi] onto [-1, 1].
+    act, lo, hi = (np.asarray(v, np.float64) for v in
+                   (es.robot.actuation.vector, model.act_lo, model.act_hi))
+    np.testing.assert_allclose(np.asarray(s.obs["actuation"]), 2 * (act - lo) / (hi - lo) - 1,
+                               atol=1e-6)
+    assert float(s.obs["actuation"][0]) == pytest.approx(-1.0, abs=1e-6)
     np.testing.assert_array_equal(masks[3], np.asarray(action_moves(model, es.robot.actuation)))
     # Under the prior, before generation 3 the endoscope's retraction (7) is the
     # sheath's (1), spent too; from generation 3 the sheath's (1) is the endoscope's (7).
@@ -294,7 +301,7 @@ def test_observed_action_mask(env, jitted, first_state, prior_env):
 def test_restart_keeps_the_robot_and_starts_the_counters_afresh(env, jitted, first_state):
     """``restart``: a running state as a new episode's first (robot, frames, branch
     kept; actions, travel, forces, exit and reward zeroed; ``restarted`` in the
-    state and the metrics). ``depth`` grows with the insertion by about its step."""
+    state and the metrics), and ``path_branch`` reads the branch."""
     s = first_state
     for _ in range(3):
         s = jitted[1](s, jnp.int32(0))
@@ -310,9 +317,7 @@ def test_restart_keeps_the_robot_and_starts_the_counters_afresh(env, jitted, fir
     assert bool(rs.restarted) and not bool(es.restarted)
     assert float(r.metrics["episode/restarted"]) == 1.0
     assert float(s.metrics["episode/restarted"]) == 0.0
-    # Three 3 mm insertions down the straight trachea: the tip's projection moved ~9 mm.
-    gain = float(env.depth(s)) - float(env.depth(first_state))
-    assert gain == pytest.approx(9e-3, rel=0.15)
+    assert int(env.path_branch(r)) == int(es.k)
 
 
 def test_random_target_mode(small_airway_env, env):
@@ -361,6 +366,7 @@ def test_gymnasium_adapter(env):
     np.testing.assert_array_equal(obs["proprio"], again["proprio"])  # reset(seed) repeats
     assert venv.single_observation_space["frames"].contains(obs["frames"][0])
     assert venv.single_observation_space["action_mask"].contains(obs["action_mask"][0])
+    assert venv.single_observation_space["actuation"].contains(obs["actuation"][0])
     # Env 0 one action before the limit: this step truncates it, and (same-step
     # auto-reset) returns its next episode's first observation, with the finished
     # episode's last one and metrics in infos.

@@ -118,34 +118,35 @@ def test_cached_auto_reset_rollout_under_scan(rollout):
 
 
 @TIMEOUT
-def test_restart_deepest_restarts_random_envs_from_the_deepest(short_env, rollout):
-    """``restart_deepest`` copies the ``count`` deepest running episodes (``env.depth``),
-    restarted (same robot and frames, fresh counters, ``restarted`` set), over
-    ``count`` others; the rest of the batch and the stored first states are untouched."""
+def test_restart_spread_draws_sources_evenly_over_the_branches(short_env, rollout):
+    """``restart_spread`` replaces ``count`` stored first states with restarted copies
+    (same robot and frames, fresh counters, ``restarted`` set) of running episodes,
+    drawn a path branch first: one episode alone in branch 1 is the source of about
+    half the copies, not 1/B. The running states are untouched."""
     wrapped = CachedAutoReset(short_env)
     state = rollout[2]
-    count = 3
-    out, cut = jax.jit(wrapped.restart_deepest, static_argnums=2)(
-        state, jax.random.PRNGKey(5), count)
-    cut = np.asarray(cut)
-    depth = np.asarray(jax.vmap(short_env.depth)(state))
-    assert np.ptp(depth) > 0  # random actions spread the batch along the path
-    src = np.argsort(-depth)[:count]
-    assert 1 <= cut.sum() <= count
-    changed = ~np.asarray(_equal(out.pipeline_state, state.pipeline_state))
-    assert not (changed & ~cut).any()
-    old_ps, new_ps = state.pipeline_state, out.pipeline_state
-    nodes = np.asarray(old_ps.robot.nodes)
-    for i in np.flatnonzero(cut):
-        j = [s for s in src if np.array_equal(np.asarray(new_ps.robot.nodes[i]), nodes[s])]
-        assert len(j) == 1 and j[0] != i
-        np.testing.assert_array_equal(np.asarray(out.obs["pixels/frames"][i]),
+    ps = state.pipeline_state
+    k = np.zeros(BATCH, np.int32)
+    k[3] = 1  # env 3 alone in branch 1, the rest in the trachea
+    state = state.replace(pipeline_state=ps.replace(k=jnp.asarray(k, ps.k.dtype)))
+    count = BATCH
+    out = jax.jit(wrapped.restart_spread, static_argnums=2)(state, jax.random.PRNGKey(5), count)
+    assert bool(np.all(np.asarray(_equal(out.pipeline_state, state.pipeline_state))))
+    assert bool(np.all(np.asarray(_equal(out.obs, state.obs))))
+    first = out.info[FIRST_PIPELINE_STATE]
+    nodes = np.asarray(state.pipeline_state.robot.nodes)
+    sources = []
+    for i in range(BATCH):  # count = BATCH: every slot holds a copy
+        j = [s for s in range(BATCH) if np.array_equal(np.asarray(first.robot.nodes[i]), nodes[s])]
+        assert len(j) >= 1
+        sources.append(j[0])
+        np.testing.assert_array_equal(np.asarray(out.info[FIRST_OBS]["pixels/frames"][i]),
                                       np.asarray(state.obs["pixels/frames"][j[0]]))
-        assert int(new_ps.steps[i]) == 0 and float(new_ps.force_max[i]) == 0.0
-        assert bool(new_ps.restarted[i]) and int(new_ps.k[i]) == int(old_ps.k[j[0]])
-        assert float(out.metrics["episode/restarted"][i]) == 1.0
-    assert not np.asarray(old_ps.restarted).any()
-    for key in (FIRST_PIPELINE_STATE, FIRST_OBS):
-        assert bool(np.all(np.asarray(_equal(out.info[key], state.info[key]))))
+        assert int(first.steps[i]) == 0 and float(first.force_max[i]) == 0.0
+        assert bool(first.restarted[i]) and int(first.k[i]) == int(k[j[0]])
+    # Branch 1 is drawn with probability 1/2 per copy: 8 draws with this key give 5;
+    # a draw uniform over the episodes would give about 1.
+    assert sources.count(3) >= 3, sources
+    assert not np.asarray(state.pipeline_state.restarted).any()
     with pytest.raises(ValueError, match="count"):
-        wrapped.restart_deepest(state, jax.random.PRNGKey(0), BATCH + 1)
+        wrapped.restart_spread(state, jax.random.PRNGKey(0), BATCH + 1)
