@@ -21,7 +21,7 @@ import json
 import time
 from pathlib import Path
 
-from jaxbroncho.agents.config import FUSIONS, MODALITIES, PRESETS, preset
+from jaxbroncho.agents.config import FUSIONS, MODALITIES, PRESETS, RESTART_SOURCES, preset
 
 
 def parse(argv=None):
@@ -55,6 +55,10 @@ def parse(argv=None):
     ap.add_argument("--restart-share", type=float, default=None,
                     help="share of the envs whose next episode starts from a copy of a "
                          "running one, spread over the path branches (a curriculum; 0 = off)")
+    ap.add_argument("--restart-source", choices=RESTART_SOURCES, default=None,
+                    help="what restarts copy: the running episodes (default) or the states "
+                         "along scripted explorer episodes (a reverse curriculum; reported "
+                         "apart, as it uses the reference path)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
@@ -101,6 +105,8 @@ def build_config(args):
         ppo["head_proprio"] = False
     if args.restart_share is not None:
         ppo["restart_share"] = args.restart_share
+    if args.restart_source is not None:
+        ppo["restart_source"] = args.restart_source
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:
@@ -182,6 +188,8 @@ def run(args) -> dict:
     if stage in ("all", "3"):
         ts = job.train(params, norm, resume=args.resume, max_updates=args.max_updates)
         params, env_steps = ts.params, int(ts.env_steps)
+        if job.start_stats:
+            out["explorer_starts"] = job.start_stats
         if int(ts.update) < cfg.ppo.updates:
             out.update(stopped_at_update=int(ts.update), updates=cfg.ppo.updates)
         del ts  # the training envs' states, and below the compiled update, before

@@ -16,6 +16,7 @@ from jaxbroncho.checks import check_number
 FUSIONS = ("cross_attention", "concat", "sum")
 MODALITIES = ("both", "vision", "proprio")  # "vision": w/o P; "proprio": w/o V
 PRESETS = ("small", "paper", "tiny")
+RESTART_SOURCES = ("running", "explorer")
 
 
 def _check(cls: str, name: str, value, lo, hi, kind=float):
@@ -149,6 +150,14 @@ class PPOConfig:
       cut random episodes and restarted them from the deepest: the restarted
       episodes then reached the target 85-99% of the time, those from resets
       generation 1, docs/log/agents.md.)
+    restart_source: what restarts copy: 'running' (the running episodes) or
+      'explorer' (the states along ``explorer_trials`` episodes of the scripted
+      look-ahead explorer, drawn once before stage III: a reverse curriculum
+      that starts episodes along a path the explorer found, as Backplay does
+      from a demonstration; the agent still learns from the reward alone, but
+      its start states use the reference path's privileged information, so
+      its results are reported apart).
+    explorer_trials: explorer episodes for ``restart_source='explorer'``.
     """
 
     num_envs: int = 256
@@ -170,6 +179,8 @@ class PPOConfig:
     mask_actions: bool = True
     head_proprio: bool = True
     restart_share: float = 0.0
+    restart_source: str = "running"
+    explorer_trials: int = 8
 
     def __post_init__(self):
         c = "PPOConfig"
@@ -194,6 +205,13 @@ class PPOConfig:
                 raise ValueError(f"{c}.{name} must be a bool, got {getattr(self, name)!r}")
         _check(c, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
         _check(c, "restart_share", self.restart_share, 0.0, 1.0)
+        if self.restart_source not in RESTART_SOURCES:
+            raise ValueError(f"{c}.restart_source {self.restart_source!r} unknown; use one of "
+                             f"{RESTART_SOURCES}")
+        _check(c, "explorer_trials", self.explorer_trials, 1, 4096, int)
+        if self.restart_source == "explorer" and not self.restart_share:
+            raise ValueError(f"{c}.restart_source 'explorer' needs restart_share > 0 "
+                             "(the share of episodes that start from the explorer's states)")
         _check(c, "hidden", self.hidden, 1, 65_536, int)
         _check(c, "layers", self.layers, 1, 64, int)
 

@@ -131,3 +131,48 @@ def dataset_path(cache: Path, env_config, pretrain, seed: int) -> Path:
                       "episode_steps": pretrain.episode_steps, "noise": pretrain.noise,
                       "seed": seed}, sort_keys=True)
     return cache / f"stage1-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
+
+
+def explorer_starts(env, trials: int, key: jax.Array, progress: bool = True,
+                    policy: str = "explorer"):
+    """Start states for a restart curriculum: the states along ``trials`` episodes
+    of the scripted look-ahead explorer (``env.explorer.lookahead_action``, the
+    reference path's privileged information, no replanning; or another
+    ``env.rollout.make_policy`` name), run side by side from resets drawn with
+    ``key``.
+
+    Every state an episode passes through before it ends is kept, restarted
+    (``env.restart``: robot and frames kept, counters fresh, ``restarted`` set);
+    only the successful episodes' where any succeeded. Returns (states, a
+    batched env ``State`` (N, ...) on the host; stats dict: ``trials``,
+    ``successes``, ``states``).
+    """
+    from tqdm import tqdm
+
+    from jaxbroncho.env.rollout import make_policy, policy_step
+
+    if trials < 1:
+        raise ValueError(f"explorer_starts: trials = {trials} must be at least 1")
+    k_reset, k_run = jax.random.split(key)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, trials))
+    step = policy_step(env, make_policy(env, policy))
+    restart = jax.jit(jax.vmap(env.restart))
+    kept, rows = [], []
+    bar = tqdm(total=env.config.max_actions, desc="explorer starts", disable=not progress,
+               leave=False)
+    for _ in range(env.config.max_actions):
+        live = np.asarray(state.done == 0)
+        if not live.any():
+            break
+        kept.append(jax.device_get(restart(state)))
+        rows.append(live)
+        k_run, k = jax.random.split(k_run)
+        state, _ = step(state, jax.random.split(k, trials))
+        bar.update(1)
+    bar.close()
+    success = np.asarray(state.metrics["episode/success"]) > 0
+    use = success if success.any() else np.ones(trials, bool)
+    mask = np.stack(rows) & use[None]  # (steps, trials)
+    states = jax.tree.map(lambda *xs: np.stack(xs)[mask], *kept)
+    return states, {"trials": trials, "successes": int(success.sum()),
+                    "states": int(mask.sum())}

@@ -183,6 +183,7 @@ class Run:
         self.agent = make_agent(cfg)
         self.key = jax.random.PRNGKey(cfg.seed)
         self._compiled: dict = {}  # jitted reset and update, shared by ``at`` copies
+        self.start_stats: dict | None = None  # ``restart_sources``' explorer episodes
 
     def at(self, logdir: str | Path) -> Run:
         """The same run (env, agent, compiled functions) writing under another folder."""
@@ -291,6 +292,22 @@ class Run:
 
         return CachedAutoReset(self.env)
 
+    def restart_sources(self):
+        """The states restarts copy: None (the running episodes) or, for
+        ``restart_source='explorer'``, ``data.explorer_starts`` of the env (drawn
+        once per run from the run's key, so a resumed run draws the same; its
+        counts in ``self.start_stats``)."""
+        c = self.cfg.ppo
+        if not c.restart_share or c.restart_source != "explorer":
+            return None
+        if "starts" not in self._compiled:
+            from jaxbroncho.agents.data import explorer_starts
+
+            self._compiled["starts"] = explorer_starts(
+                self.env, c.explorer_trials, jax.random.fold_in(self.key, 6), self.progress)
+        states, self.start_stats = self._compiled["starts"]
+        return states
+
     def init_train_state(self, params, norm) -> TrainState:
         c = self.cfg.ppo
         tx = make_optimizer(c, params)
@@ -327,7 +344,7 @@ class Run:
         if resume and mgr.latest_step() is not None:
             ts = _committed(ckpt.restore(mgr, mgr.latest_step(), ts))
         update = self._jit("update", lambda: make_update(
-            self.agent, self.wrapper(), c, make_optimizer(c, params)))
+            self.agent, self.wrapper(), c, make_optimizer(c, params), self.restart_sources()))
         logger = Logger(self.logdir, resume)
         total = c.updates
         start = int(ts.update)

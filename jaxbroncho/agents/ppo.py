@@ -176,12 +176,15 @@ def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig
                    "loss/approx_kl": approx_kl, "loss/clip_frac": clip_frac}
 
 
-def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransformation):
+def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransformation,
+                sources=None):
     """The pure update function: refresh the resets, roll out, GAE, SGD.
 
     ``wrapper`` is the batched auto-reset env (``env.wrappers.CachedAutoReset``:
     ``step(state, action (B,))``, ``refresh(state, key)`` and, with
-    ``cfg.restart_share``, ``restart_spread(state, key, count)``).
+    ``cfg.restart_share``, ``restart_spread(state, key, count, sources)``);
+    ``sources``: the batched states restarts copy (``data.explorer_starts``),
+    or None for the running episodes.
     Returns ``update(ts) -> (ts, metrics)`` with per-update scalars: the
     mean loss parts, ``rollout/reward`` (mean per step), and over the episodes
     from a reset that ended in this rollout ``episodes``, ``success`` (count),
@@ -269,7 +272,7 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
         key, k_refresh, k_roll, k_sgd = jax.random.split(ts.key, 4)
         es = wrapper.refresh(ts.env_state, k_refresh)
         if restarts:
-            es = wrapper.restart_spread(es, jax.random.fold_in(k_refresh, 1), restarts)
+            es = wrapper.restart_spread(es, jax.random.fold_in(k_refresh, 1), restarts, sources)
         carry = (ts.params, ts.norm, es, k_roll, ts.ep_return)
         (_, _, es, _, ep_ret), (tr, stats) = jax.lax.scan(rollout_step, carry, None, length=T)
         last_value = policy_apply(agent, ts.params, ts.norm, es.obs)[1]

@@ -141,7 +141,8 @@ class CachedAutoReset(Wrapper):
         info.update({FIRST_PIPELINE_STATE: first.pipeline_state, FIRST_OBS: first.obs})
         return state.replace(info=info)
 
-    def restart_spread(self, state: State, rng: jax.Array, count: int) -> State:
+    def restart_spread(self, state: State, rng: jax.Array, count: int,
+                       sources: State | None = None) -> State:
         """Replace ``count`` stored first states, in slots drawn at random, with
         restarted copies of running episodes spread over the depths reached (a
         training curriculum in the spirit of Go-Explore: the far parts of the
@@ -155,7 +156,10 @@ class CachedAutoReset(Wrapper):
         where that slot's episode next finishes. No running episode is cut, and
         the batch's running states are untouched. Call it after ``refresh``.
 
-        state: the batched state; rng: one PRNG key; count: static int in [0, B].
+        state: the batched state; rng: one PRNG key; count: static int in [0, B];
+        sources: a batched env ``State`` (N, ...) to draw from instead of the
+        running episodes (``agents.data.explorer_starts``' states, say), with
+        the env's own info entries.
         """
         batch = state.done.shape[0]
         if not 0 <= count <= batch:
@@ -163,15 +167,20 @@ class CachedAutoReset(Wrapper):
         if count == 0:
             return state
         k_bin, k_src, k_slot = jax.random.split(rng, 3)
-        branch = jax.vmap(self.env.path_branch)(state)  # (B,) int
+        env_keys = [k for k in state.info if k not in CACHED_INFO_KEYS]
+        base = state.replace(info={k: state.info[k] for k in env_keys})
+        if sources is not None:
+            if sorted(sources.info) != sorted(env_keys):
+                raise ValueError(f"restart_spread: the sources' info keys {sorted(sources.info)} "
+                                 f"are not the env's {sorted(env_keys)}")
+            base = sources
+        branch = jax.vmap(self.env.path_branch)(base)  # (N,) int
         bins = jnp.arange(self.env.max_path_branches)
         present = jnp.any(branch[:, None] == bins[None], axis=0)
         chosen = jax.random.categorical(k_bin, jnp.where(present, 0.0, -jnp.inf), shape=(count,))
         src = jax.random.categorical(
             k_src, jnp.where(branch[None] == chosen[:, None], 0.0, -jnp.inf))  # (count,)
         dst = jax.random.permutation(k_slot, batch)[:count]
-        env_keys = [k for k in state.info if k not in CACHED_INFO_KEYS]
-        base = state.replace(info={k: state.info[k] for k in env_keys})
         copies = jax.vmap(self.env.restart)(jax.tree.map(lambda x: x[src], base))
         info = dict(state.info)
         info[FIRST_PIPELINE_STATE] = jax.tree.map(

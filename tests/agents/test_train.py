@@ -173,3 +173,33 @@ def test_resume_needs_a_checkpoint_of_the_same_config(tmp_path, pretrained, tiny
         train.main(["--config", "tiny", "--task", "LUL:3", "--resume",
                     "--logdir", str(tmp_path / "other")])
     assert json.loads(json.dumps(ckpt.saved_config(tmp_path / "other")[0].to_dict()))
+
+
+def test_restarts_from_policy_episodes(tiny_run):
+    """``data.explorer_starts`` keeps every state the episodes passed through,
+    restarted (counters fresh), and ``restart_spread`` with them as sources puts
+    copies of them in the stored first-state slots. Random episodes here: the
+    look-ahead explorer's compilation is the training run's to pay."""
+    from jaxbroncho.agents.data import explorer_starts
+    from jaxbroncho.env.wrappers import FIRST_PIPELINE_STATE, CachedAutoReset
+
+    env = tiny_run.env
+    states, stats = explorer_starts(env, 3, jax.random.PRNGKey(0), progress=False,
+                                    policy="random")
+    n = stats["states"]
+    assert stats["trials"] == 3 and n == states.done.shape[0]
+    # Each episode adds its states until it ends (at most max_actions each).
+    assert 3 <= n <= 3 * env.config.max_actions
+    assert np.all(np.asarray(states.pipeline_state.steps) == 0)
+    assert np.all(np.asarray(states.pipeline_state.restarted))
+    nodes = np.asarray(states.pipeline_state.robot.nodes)
+    assert len({a.tobytes() for a in nodes}) > 3  # the robot moved along the way
+    wrapped = CachedAutoReset(env)
+    batch = wrapped.reset(jax.random.split(jax.random.PRNGKey(1), 4))
+    out = wrapped.restart_spread(batch, jax.random.PRNGKey(2), 4, states)
+    first = np.asarray(out.info[FIRST_PIPELINE_STATE].robot.nodes)
+    for row in first:
+        assert any(np.array_equal(row, b) for b in nodes)
+    bad = states.replace(info={"other": states.info["truncation"]})
+    with pytest.raises(ValueError, match="info keys"):
+        wrapped.restart_spread(batch, jax.random.PRNGKey(2), 4, bad)
