@@ -59,6 +59,9 @@ def parse(argv=None):
                     help="what restarts copy: the running episodes (default) or the states "
                          "along scripted explorer episodes (a reverse curriculum; reported "
                          "apart, as it uses the reference path)")
+    ap.add_argument("--episode-actions", type=int, default=None,
+                    help="truncate training episodes after this many actions (default: "
+                         "--max-actions; evaluation keeps --max-actions)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
@@ -107,6 +110,8 @@ def build_config(args):
         ppo["restart_share"] = args.restart_share
     if args.restart_source is not None:
         ppo["restart_source"] = args.restart_source
+    if args.episode_actions is not None:
+        ppo["episode_actions"] = args.episode_actions
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:

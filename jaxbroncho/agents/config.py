@@ -158,6 +158,10 @@ class PPOConfig:
       its start states use the reference path's privileged information, so
       its results are reported apart).
     explorer_trials: explorer episodes for ``restart_source='explorer'``.
+    episode_actions: training episodes are truncated (bootstrapped from V, not
+      terminated) after this many actions; 0 = the env's ``max_actions`` (500).
+      Shorter episodes end more often, so more of them start from restarts;
+      evaluation keeps ``max_actions``.
     """
 
     num_envs: int = 256
@@ -181,6 +185,7 @@ class PPOConfig:
     restart_share: float = 0.0
     restart_source: str = "running"
     explorer_trials: int = 8
+    episode_actions: int = 0
 
     def __post_init__(self):
         c = "PPOConfig"
@@ -209,6 +214,7 @@ class PPOConfig:
             raise ValueError(f"{c}.restart_source {self.restart_source!r} unknown; use one of "
                              f"{RESTART_SOURCES}")
         _check(c, "explorer_trials", self.explorer_trials, 1, 4096, int)
+        _check(c, "episode_actions", self.episode_actions, 0, 100_000, int)
         if self.restart_source == "explorer" and not self.restart_share:
             raise ValueError(f"{c}.restart_source 'explorer' needs restart_share > 0 "
                              "(the share of episodes that start from the explorer's states)")

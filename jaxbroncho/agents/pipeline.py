@@ -290,7 +290,8 @@ class Run:
     def wrapper(self):
         from jaxbroncho.env.wrappers import CachedAutoReset
 
-        return CachedAutoReset(self.env)
+        n = self.cfg.ppo.episode_actions
+        return CachedAutoReset(self.env.with_max_actions(n) if n else self.env)
 
     def restart_sources(self):
         """The states restarts copy: None (the running episodes) or, for

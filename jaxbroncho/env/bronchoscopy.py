@@ -18,6 +18,8 @@ for one environment; batching is the wrappers' job.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -151,6 +153,14 @@ class BronchoEnv(Env):
 
     # The fixed data a step reads, which ``replace`` may swap.
     DATA = ("tasks", "grid", "contact", "field")
+
+    def with_max_actions(self, max_actions: int) -> BronchoEnv:
+        """A shallow copy (the same fixed data, nothing rebuilt) whose episodes are
+        truncated after ``max_actions`` actions (``EnvConfig.max_actions``, checked)."""
+        config = dataclasses.replace(self.config, max_actions=max_actions)
+        copy = type(self).__new__(type(self))
+        copy.__dict__.update(self.__dict__, config=config)
+        return copy
 
     def replace(self, **data) -> BronchoEnv:
         """A shallow copy of this env with some of its fixed data replaced.

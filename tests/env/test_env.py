@@ -76,6 +76,12 @@ def test_time_limit_is_a_truncation(env, jitted, first_state):
         steps=jnp.int32(env.config.max_actions - 2)))
     s = jitted[1](one_before, jnp.int32(0))
     assert float(s.done) == 0.0 and float(s.info["truncation"]) == 0.0
+    # A shorter limit for training: a copy on the same fixed data, limit checked.
+    short = env.with_max_actions(7)
+    assert short.config.max_actions == 7 and env.config.max_actions != 7
+    assert short.grid is env.grid and short.tasks is env.tasks and short.field is env.field
+    with pytest.raises(ValueError, match="max_actions"):
+        env.with_max_actions(0)
 
 
 def test_terminal_exit_on_the_last_step_is_a_termination(env, jitted, first_state):
