@@ -173,7 +173,7 @@ class CachedAutoReset(Wrapper):
             if sorted(sources.info) != sorted(env_keys):
                 raise ValueError(f"restart_spread: the sources' info keys {sorted(sources.info)} "
                                  f"are not the env's {sorted(env_keys)}")
-            base = sources
+            base = jax.tree.map(jnp.asarray, sources)  # host arrays cannot take traced indices
         branch = jax.vmap(self.env.path_branch)(base)  # (N,) int
         bins = jnp.arange(self.env.max_path_branches)
         present = jnp.any(branch[:, None] == bins[None], axis=0)

@@ -196,7 +196,9 @@ def test_restarts_from_policy_episodes(tiny_run):
     assert len({a.tobytes() for a in nodes}) > 3  # the robot moved along the way
     wrapped = CachedAutoReset(env)
     batch = wrapped.reset(jax.random.split(jax.random.PRNGKey(1), 4))
-    out = wrapped.restart_spread(batch, jax.random.PRNGKey(2), 4, states)
+    # Jitted, as in the PPO update, with the host (numpy) states as constants.
+    out = jax.jit(lambda b, k: wrapped.restart_spread(b, k, 4, states))(
+        batch, jax.random.PRNGKey(2))
     first = np.asarray(out.info[FIRST_PIPELINE_STATE].robot.nodes)
     for row in first:
         assert any(np.array_equal(row, b) for b in nodes)
