@@ -9,7 +9,9 @@ step produced (I_{t+1}). Saved as one ``.npz`` and reused when the same
 settings ask again.
 
 Also the proprioception normaliser (mean and standard deviation per
-coordinate over the dataset), which the encoder and PPO share.
+coordinate over the dataset), which the encoder and PPO share, and the
+explorer's start states for stage III's restart curriculum
+(``explorer_starts``).
 """
 
 from __future__ import annotations

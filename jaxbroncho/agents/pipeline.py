@@ -182,7 +182,9 @@ class Run:
         self.env = make_env(cfg, airway, progress)
         self.agent = make_agent(cfg)
         self.key = jax.random.PRNGKey(cfg.seed)
-        self._compiled: dict = {}  # jitted reset and update, shared by ``at`` copies
+        # The jitted reset and update, and the explorer's start states, shared by
+        # ``at`` copies (``release`` drops them).
+        self._compiled: dict = {}
         self.start_stats: dict | None = None  # ``restart_sources``' explorer episodes
 
     def at(self, logdir: str | Path) -> Run:

@@ -157,10 +157,7 @@ class BronchoEnv(Env):
     def with_max_actions(self, max_actions: int) -> BronchoEnv:
         """A shallow copy (the same fixed data, nothing rebuilt) whose episodes are
         truncated after ``max_actions`` actions (``EnvConfig.max_actions``, checked)."""
-        config = dataclasses.replace(self.config, max_actions=max_actions)
-        copy = type(self).__new__(type(self))
-        copy.__dict__.update(self.__dict__, config=config)
-        return copy
+        return self._shallow(config=dataclasses.replace(self.config, max_actions=max_actions))
 
     def replace(self, **data) -> BronchoEnv:
         """A shallow copy of this env with some of its fixed data replaced.
@@ -176,8 +173,12 @@ class BronchoEnv(Env):
         if bad:
             raise ValueError(f"BronchoEnv.replace: {bad} are not fixed data; "
                              f"replaceable: {self.DATA}")
+        return self._shallow(**data)
+
+    def _shallow(self, **attrs) -> BronchoEnv:
+        """A copy sharing every attribute but ``attrs``, which it sets; nothing rebuilt."""
         copy = type(self).__new__(type(self))
-        copy.__dict__.update(self.__dict__, **data)
+        copy.__dict__.update(self.__dict__, **attrs)
         return copy
 
     # -- the Brax contract ---------------------------------------------------
