@@ -62,6 +62,10 @@ def parse(argv=None):
     ap.add_argument("--episode-actions", type=int, default=None,
                     help="truncate training episodes after this many actions (default: "
                          "--max-actions; evaluation keeps --max-actions)")
+    ap.add_argument("--bc-warm-start", type=int, default=None, metavar="N",
+                    help="before PPO, clone the actions of the successful ones of N scripted "
+                         "explorer episodes into the actor (not the paper's; reported apart; "
+                         "default 0 = off)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
@@ -112,6 +116,8 @@ def build_config(args):
         ppo["restart_source"] = args.restart_source
     if args.episode_actions is not None:
         ppo["episode_actions"] = args.episode_actions
+    if args.bc_warm_start is not None:
+        ppo["bc_trials"] = args.bc_warm_start
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:
@@ -195,6 +201,8 @@ def run(args) -> dict:
         params, env_steps = ts.params, int(ts.env_steps)
         if job.start_stats:
             out["explorer_starts"] = job.start_stats
+        if job.bc_stats:
+            out["bc_warm_start"] = job.bc_stats
         if int(ts.update) < cfg.ppo.updates:
             out.update(stopped_at_update=int(ts.update), updates=cfg.ppo.updates)
         del ts  # the training envs' states, and below the compiled update, before

@@ -162,6 +162,12 @@ class PPOConfig:
       terminated) after this many actions; 0 = the env's ``max_actions`` (500).
       Shorter episodes end more often, so more of them start from restarts;
       evaluation keeps ``max_actions``.
+    bc_trials: a behaviour-cloning warm start, not the paper's (0 = off, the
+      default: the agent learns from the reward alone): before PPO, the
+      actor is fitted to the actions of the successful ones of this many
+      look-ahead explorer episodes, and the critic to their discounted returns
+      (``agents.bc``; the encoder is not trained by it). Reported apart.
+    bc_epochs, bc_lr: its passes over the demonstrations and Adam learning rate.
     """
 
     num_envs: int = 256
@@ -186,6 +192,9 @@ class PPOConfig:
     restart_source: str = "running"
     explorer_trials: int = 8
     episode_actions: int = 0
+    bc_trials: int = 0
+    bc_epochs: int = 30
+    bc_lr: float = 1e-3
 
     def __post_init__(self):
         c = "PPOConfig"
@@ -215,6 +224,9 @@ class PPOConfig:
                              f"{RESTART_SOURCES}")
         _check(c, "explorer_trials", self.explorer_trials, 1, 4096, int)
         _check(c, "episode_actions", self.episode_actions, 0, 100_000, int)
+        _check(c, "bc_trials", self.bc_trials, 0, 4096, int)
+        _check(c, "bc_epochs", self.bc_epochs, 1, 10_000, int)
+        _check(c, "bc_lr", self.bc_lr, 1e-8, 1.0)
         if self.restart_source == "explorer" and not self.restart_share:
             raise ValueError(f"{c}.restart_source 'explorer' needs restart_share > 0 "
                              "(the share of episodes that start from the explorer's states)")

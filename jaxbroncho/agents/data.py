@@ -135,13 +135,53 @@ def dataset_path(cache: Path, env_config, pretrain, seed: int) -> Path:
     return cache / f"stage1-{hashlib.sha1(key.encode()).hexdigest()[:12]}.npz"
 
 
+def explorer_episodes(env, trials: int, key: jax.Array, keep, progress: bool = True,
+                      policy: str = "explorer", desc: str = "explorer episodes"):
+    """Run ``trials`` episodes of a scripted policy side by side and keep something
+    of every step.
+
+    The episodes start from resets drawn with ``key`` and run the
+    ``env.rollout.make_policy`` named ``policy`` (default the look-ahead
+    explorer, ``env.explorer.lookahead_action``: the reference path's
+    privileged information, no replanning) until they end or
+    ``max_actions``. ``keep(state, action, next_state)`` of one env (vmapped
+    and jitted here) is taken at every step, on the host.
+
+    Returns (kept: a list over steps of host pytrees (trials, ...); live:
+    (steps, trials) bool, the episode was running at that step; success:
+    (trials,) bool).
+    """
+    from tqdm import tqdm
+
+    from jaxbroncho.env.rollout import make_policy, policy_step
+
+    if trials < 1:
+        raise ValueError(f"explorer episodes: trials = {trials} must be at least 1")
+    k_reset, k_run = jax.random.split(key)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, trials))
+    step = policy_step(env, make_policy(env, policy))
+    take = jax.jit(jax.vmap(keep))
+    kept, rows = [], []
+    bar = tqdm(total=env.config.max_actions, desc=desc, disable=not progress, leave=False)
+    for _ in range(env.config.max_actions):
+        live = np.asarray(state.done == 0)
+        if not live.any():
+            break
+        k_run, k = jax.random.split(k_run)
+        nxt, action = step(state, jax.random.split(k, trials))
+        kept.append(jax.device_get(take(state, action, nxt)))
+        rows.append(live)
+        state = nxt
+        bar.update(1)
+    bar.close()
+    success = np.asarray(state.metrics["episode/success"]) > 0
+    return kept, np.stack(rows), success
+
+
 def explorer_starts(env, trials: int, key: jax.Array, progress: bool = True,
                     policy: str = "explorer"):
     """Start states for a restart curriculum: the states along ``trials`` episodes
-    of the scripted look-ahead explorer (``env.explorer.lookahead_action``, the
-    reference path's privileged information, no replanning; or another
-    ``env.rollout.make_policy`` name), run side by side from resets drawn with
-    ``key``.
+    of the scripted look-ahead explorer (``explorer_episodes``).
 
     Every state an episode passes through before it ends is kept, restarted
     (``env.restart``: robot and frames kept, counters fresh, ``restarted`` set);
@@ -149,32 +189,61 @@ def explorer_starts(env, trials: int, key: jax.Array, progress: bool = True,
     batched env ``State`` (N, ...) on the host; stats dict: ``trials``,
     ``successes``, ``states``).
     """
-    from tqdm import tqdm
-
-    from jaxbroncho.env.rollout import make_policy, policy_step
-
-    if trials < 1:
-        raise ValueError(f"explorer_starts: trials = {trials} must be at least 1")
-    k_reset, k_run = jax.random.split(key)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, trials))
-    step = policy_step(env, make_policy(env, policy))
-    restart = jax.jit(jax.vmap(env.restart))
-    kept, rows = [], []
-    bar = tqdm(total=env.config.max_actions, desc="explorer starts", disable=not progress,
-               leave=False)
-    for _ in range(env.config.max_actions):
-        live = np.asarray(state.done == 0)
-        if not live.any():
-            break
-        kept.append(jax.device_get(restart(state)))
-        rows.append(live)
-        k_run, k = jax.random.split(k_run)
-        state, _ = step(state, jax.random.split(k, trials))
-        bar.update(1)
-    bar.close()
-    success = np.asarray(state.metrics["episode/success"]) > 0
+    kept, live, success = explorer_episodes(
+        env, trials, key, lambda s, a, n: env.restart(s), progress, policy, "explorer starts")
     use = success if success.any() else np.ones(trials, bool)
-    mask = np.stack(rows) & use[None]  # (steps, trials)
+    mask = live & use[None]  # (steps, trials)
     states = jax.tree.map(lambda *xs: np.stack(xs)[mask], *kept)
     return states, {"trials": trials, "successes": int(success.sum()),
                     "states": int(mask.sum())}
+
+
+def returns_to_go(reward: np.ndarray, live: np.ndarray, gamma: float) -> np.ndarray:
+    """(steps, n) float64: sum_k gamma^k r_{t+k} over the rest of each episode.
+
+    reward, live: (steps, n); an episode runs while ``live`` and its rewards
+    after that are ignored.
+    """
+    reward = np.where(live, reward, 0.0)
+    ret = np.zeros(reward.shape, np.float64)
+    acc = np.zeros(reward.shape[1:])
+    for t in range(reward.shape[0] - 1, -1, -1):
+        acc = reward[t] + gamma * acc * live[t]
+        ret[t] = acc
+    return ret
+
+
+@struct.dataclass
+class Demos:
+    """Steps of successful scripted episodes, for the behaviour-cloning warm start.
+
+    obs: the env's observation dict, each (N, ...); action: (N,) int32, the
+    action the explorer took there; ret: (N,) float32, the discounted return
+    from that step to the episode's end (the critic's target).
+    """
+
+    obs: dict
+    action: np.ndarray
+    ret: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.action.shape[0])
+
+
+def explorer_demos(env, trials: int, key: jax.Array, gamma: float, progress: bool = True,
+                   policy: str = "explorer"):
+    """``Demos`` of the successful ones of ``trials`` look-ahead explorer episodes
+    (``explorer_episodes``): every step's observation and action, and the
+    discounted (``gamma``) return to the episode's end. Returns (demos, stats
+    dict: ``trials``, ``successes``, ``samples``); no samples where none succeeded.
+    """
+    kept, live, success = explorer_episodes(
+        env, trials, key, lambda s, a, n: (s.obs, a, n.reward), progress, policy,
+        "explorer demonstrations")
+    obs, action, reward = jax.tree.map(lambda *xs: np.stack(xs), *kept)  # (steps, trials, ...)
+    ret = returns_to_go(reward, live, gamma)
+    mask = live & success[None]
+    demos = Demos(obs={k: v[mask] for k, v in obs.items()},
+                  action=action[mask].astype(np.int32), ret=ret[mask].astype(np.float32))
+    return demos, {"trials": trials, "successes": int(success.sum()), "samples": demos.size}

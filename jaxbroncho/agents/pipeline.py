@@ -186,6 +186,7 @@ class Run:
         # ``at`` copies (``release`` drops them).
         self._compiled: dict = {}
         self.start_stats: dict | None = None  # ``restart_sources``' explorer episodes
+        self.bc_stats: dict | None = None  # ``bc_warm_start``'s demonstrations and fit
 
     def at(self, logdir: str | Path) -> Run:
         """The same run (env, agent, compiled functions) writing under another folder."""
@@ -311,6 +312,24 @@ class Run:
         states, self.start_stats = self._compiled["starts"]
         return states
 
+    def bc_warm_start(self, params, norm):
+        """The heads fitted to ``cfg.ppo.bc_trials`` explorer episodes (``agents.bc``);
+        its counts and losses in ``self.bc_stats``."""
+        from jaxbroncho.agents.bc import fit_heads
+        from jaxbroncho.agents.data import explorer_demos
+
+        c = self.cfg.ppo
+        demos, stats = explorer_demos(self.env, c.bc_trials, jax.random.fold_in(self.key, 7),
+                                      c.gamma, self.progress)
+        try:
+            params, fit = fit_heads(self.agent, params, norm, demos, c.bc_epochs, 256, c.bc_lr,
+                                    c.c1, jax.random.fold_in(self.key, 8), self.progress)
+        except ValueError as err:
+            raise ValueError(f"{err} ({stats['successes']} of {stats['trials']} "
+                             "explorer episodes succeeded)") from None
+        self.bc_stats = {**stats, **fit}
+        return params
+
     def init_train_state(self, params, norm) -> TrainState:
         c = self.cfg.ppo
         tx = make_optimizer(c, params)
@@ -342,9 +361,12 @@ class Run:
         from tqdm import tqdm
 
         c = self.cfg.ppo
-        ts = self.init_train_state(params, norm)
         mgr = ckpt.manager(self.logdir)
-        if resume and mgr.latest_step() is not None:
+        resuming = resume and mgr.latest_step() is not None
+        if c.bc_trials and not resuming:  # a resumed run's checkpoint holds the cloned heads
+            params = self.bc_warm_start(params, norm)
+        ts = self.init_train_state(params, norm)
+        if resuming:
             ts = _committed(ckpt.restore(mgr, mgr.latest_step(), ts))
         update = self._jit("update", lambda: make_update(
             self.agent, self.wrapper(), c, make_optimizer(c, params), self.restart_sources()))

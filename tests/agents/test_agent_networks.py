@@ -186,6 +186,8 @@ def test_frozen_encoder_stays():
     (lambda: dict(encoder=EncoderConfig(modality="touch")), "modality"),
     (lambda: dict(image_size=36), "divisible"),
     (lambda: dict(ppo=PPOConfig(num_envs=3, rollout_steps=5, minibatches=2)), "divisible"),
+    (lambda: dict(ppo=PPOConfig(bc_trials=-1)), "bc_trials"),
+    (lambda: dict(ppo=PPOConfig(bc_epochs=0)), "bc_epochs"),
     (lambda: dict(preset="huge"), "preset"),
     (lambda: dict(eval_trials=0), "eval_trials"),
 ])
