@@ -54,8 +54,9 @@ class ImportConfig:
     Attributes:
       resolution: isotropic voxel edge of the skeleton and of the SDF grid's
         fine level; the input is resampled to it [m, 0.1-0.5 mm].
-      smooth: Gaussian sigma applied to the signed distance, which rounds
-        the staircase of a voxel mask [voxels of ``resolution``, 0-3].
+      smooth: Gaussian sigma applied to the signed distance within a voxel
+        or two of the wall (``smooth_wall``), which rounds the staircase of a
+        voxel mask [voxels of ``resolution``, 0-3].
       band: accurate SDF band outside the wall [m, 1-20 mm].
       points_per_branch: centerline samples per branch [2-16].
       spur_ratio: a terminal skeleton chain shorter than ``spur_ratio`` lumen
@@ -308,6 +309,29 @@ def signed_distance(mask: np.ndarray, spacing: float) -> np.ndarray:
     return d
 
 
+def smooth_wall(raw: np.ndarray, sigma: float, res: float) -> np.ndarray:
+    """The signed distance ``raw`` (metres, on a grid of edge ``res``) with the voxel
+    staircase of its wall rounded by a Gaussian of ``sigma`` voxels (0: ``raw``
+    itself).
+
+    The smoothed field is used within one voxel of the wall, the raw distance
+    from two voxels on, blended linearly between. A Gaussian of the whole field
+    would also round off the distance's ridge on a tube's medial axis, where it
+    reads about 1.25 sigma too shallow (0.63 mm at 0.5 mm voxels): a gen-4
+    branch of 2.1 mm radius then read 1.25 mm deep at its centreline instead
+    of 1.88, and the 1.3 mm endoscope touched the wall on the axis, so the
+    explorer could not enter it.
+    """
+    if not sigma:
+        return raw
+    out = ndimage.gaussian_filter(raw, sigma, mode="nearest")
+    for x0 in range(0, raw.shape[0], 32):  # slabs: small temporaries
+        r, s = raw[x0 : x0 + 32], out[x0 : x0 + 32]
+        w = np.clip(np.abs(r) / np.float32(res) - 1.0, 0.0, 1.0)
+        s += w * (r - s)
+    return out
+
+
 def _isotropic(mask: np.ndarray, spacing: np.ndarray, res: float) -> np.ndarray:
     """Resample a mask with voxel edges ``spacing`` (3,) m to cubes of ``res`` m.
 
@@ -381,9 +405,8 @@ def airway_from_mask(
     raw = signed_distance(iso, res)
     del iso
     # The Gaussian rounds the voxel staircase of the wall (for contact normals
-    # and shading); the radii come from the raw distance, which the Gaussian
-    # would lower on the medial axis.
-    sdf = ndimage.gaussian_filter(raw, config.smooth, mode="nearest") if config.smooth else raw
+    # and shading), near the wall only; the radii come from the raw distance.
+    sdf = smooth_wall(raw, config.smooth, res)
     # (Should smoothing cut off a thread-thin part, the skeleton keeps its
     # largest component.)
     tree, stats = centerline.tree_from_mask(

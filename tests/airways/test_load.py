@@ -11,7 +11,7 @@ import trimesh
 from jaxbroncho.airways import LOBE_NAMES, build_airway, get_case
 from jaxbroncho.airways.airway import load_case, save_case
 from jaxbroncho.airways.centerline import AirwayImportWarning
-from jaxbroncho.airways.compare import compare_trees, voxelise_airway, write_nifti
+from jaxbroncho.airways.compare import _dense, compare_trees, voxelise_airway, write_nifti
 from jaxbroncho.airways.load import ImportConfig, airway_from_mask, import_airway, read_mesh
 from jaxbroncho.airways.load import main as load_main
 from jaxbroncho.airways.report import main as report_main
@@ -134,6 +134,11 @@ def test_the_grid_is_the_masks_distance(hand_airway):
 
 
 def test_round_trip_of_a_generated_tree(small_airway, tmp_path):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxbroncho.airways import grid_distance
+
     # The small test anatomy (generations 0-4) voxelised at 0.5 mm (its grid's
     # coarse lattice), written with a flipped x axis and read back.
     mask, origin, h = voxelise_airway(small_airway)
@@ -150,6 +155,25 @@ def test_round_trip_of_a_generated_tree(small_airway, tmp_path):
         assert rep["dist_mm"][way]["max"] < 1.0, rep
         assert rep["dist_mm"][way]["p95_all"] < 1.0, rep
     assert rep["radius_rel_err_mean"] < 0.06, rep
+    # The imported SDF is a distance inside the lumen too: on the original's
+    # centerlines (middle halves of generations 1-4) it reads the original's
+    # depth to within half a voxel. (Smoothing the whole field read the axis
+    # 0.55 mm too shallow on average, and the endoscope touched the wall there.)
+    pts = np.asarray(small_airway.tree.points, np.float64)
+    gen = np.asarray(small_airway.tree.generation)
+    sel = np.flatnonzero((gen >= 1) & (gen <= 4))
+    q, ids = _dense(pts[sel], 0.25e-3)
+    a, b = pts[sel][ids, 0], pts[sel][ids, -1]
+    span = np.linalg.norm(b - a, axis=1)
+    mid = (np.linalg.norm(q - a, axis=1) > span / 4) & (np.linalg.norm(q - b, axis=1) > span / 4)
+    p = q[mid]
+    d_orig = np.asarray(jax.vmap(lambda x: grid_distance(small_airway.grid, x))(
+        jnp.asarray(p, jnp.float32)))
+    d_imp = np.asarray(jax.vmap(lambda x: grid_distance(imported.grid, x))(
+        jnp.asarray(p - shift, jnp.float32)))
+    err = np.abs(d_imp - d_orig)  # measured: mean 0.17 mm, p95 0.25 mm
+    assert err.mean() < 0.25e-3 and np.percentile(err, 95) < 0.35e-3, (
+        err.mean(), np.percentile(err, 95))
 
 
 def test_case_file_round_trip_and_case_option(hand_airway, tmp_path):
