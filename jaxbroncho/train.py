@@ -66,6 +66,8 @@ def parse(argv=None):
                     help="before PPO, clone the actions of the successful ones of N scripted "
                          "explorer episodes into the actor (not the paper's; reported apart; "
                          "default 0 = off)")
+    ap.add_argument("--bc-epochs", type=int, default=None,
+                    help="passes of the warm start over the demonstrations (default 30)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
@@ -118,6 +120,8 @@ def build_config(args):
         ppo["episode_actions"] = args.episode_actions
     if args.bc_warm_start is not None:
         ppo["bc_trials"] = args.bc_warm_start
+    if args.bc_epochs is not None:
+        ppo["bc_epochs"] = args.bc_epochs
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:

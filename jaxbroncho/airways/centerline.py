@@ -297,29 +297,105 @@ def _resample(p: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np
     return pts, np.interp(t, s, values)
 
 
+def _arc(p: np.ndarray) -> np.ndarray:
+    """(m,) arc length along a polyline (m, 3), from 0."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+
+
+def _line_fit(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(point, unit direction) of the least-squares line through points (m, 3), m >= 2."""
+    c = p.mean(0)
+    _, _, vt = np.linalg.svd(p - c, full_matrices=False)
+    d = vt[0]
+    return c, d if d @ (p[-1] - p[0]) >= 0 else -d
+
+
+def _nearest_to_lines(lines) -> np.ndarray:
+    """(3,) the point nearest (least squares) to lines [(point, unit direction), ...]."""
+    a, b = np.zeros((3, 3)), np.zeros(3)
+    for c, d in lines:
+        m = np.eye(3) - np.outer(d, d)
+        a += m
+        b += m @ c
+    return np.linalg.solve(a, b)
+
+
+def relocate_junction(parent: np.ndarray, kids: list[np.ndarray], reach: float):
+    """Move a skeleton branch point to where its branches' straight parts meet.
+
+    Thinning puts the branch point of a bifurcation downstream of the
+    geometric one, where the lumens of the two children part (about a
+    radius further for the acute angles of the airways), and bends the
+    skeleton towards it: the children's skeletons then run up to 1.3 mm off
+    the true centerlines within a few millimetres of the junction (the
+    default tree's round trip). The branch point is moved to the point
+    nearest (least squares) to the lines fitted to the parent's and the
+    children's paths between ``reach`` and 3 ``reach`` from the skeleton's
+    branch point; the parent is cut (or extended straight) to it, and each
+    child runs straight from it to its path beyond ``reach``.
+
+    Args:
+      parent: (m, 3) the parent's path, ending at the skeleton's branch point.
+      kids: the children's paths (k, 3) each, starting there.
+      reach: metres: the junction zone's size (the branch point's inscribed
+        radius, say).
+    Returns:
+      (parent, kids), the same when a path is too short to fit a line
+      outside the zone or the point found is more than 3 ``reach`` away
+      (the skeleton's branch point was found up to 2.2 ``reach`` downstream).
+    """
+    j = parent[-1]
+    sp = _arc(parent)
+    sp = sp[-1] - sp  # distance back from the branch point
+    seg_p = parent[(sp >= reach) & (sp <= 3 * reach)]
+    segs = []
+    for k in kids:
+        sk = _arc(k)
+        segs.append(k[(sk >= reach) & (sk <= 3 * reach)])
+    if len(seg_p) < 3 or any(len(g) < 3 for g in segs):
+        return parent, kids
+    lines = [_line_fit(seg_p)] + [_line_fit(g) for g in segs]
+    try:
+        b = _nearest_to_lines(lines)
+    except np.linalg.LinAlgError:
+        return parent, kids
+    if not np.all(np.isfinite(b)) or np.linalg.norm(b - j) > 3 * reach:
+        return parent, kids
+    # The parent: its path up to the point nearest to b, then b.
+    cut = int(np.argmin(np.linalg.norm(parent - b, axis=1)))
+    new_parent = np.concatenate([parent[: max(cut, 1)], b[None]])
+    new_kids = []
+    for k in kids:
+        sk = _arc(k)
+        new_kids.append(np.concatenate([b[None], k[sk >= reach]]))
+    return new_parent, new_kids
+
+
 def branch_geometry(
     sk: Skeleton, br: Branches, origin: np.ndarray, spacing: float, n_points: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centerline samples and lumen radii of every branch.
 
-    The voxel path is smoothed (moving average over about one lumen radius)
-    and resampled evenly in arc length; a child starts at its parent's end,
-    as in a generated tree. The radius is the distance transform along the
-    path, leaving out its ends inside the inscribed spheres of the branch
-    points (where the lumen is wider than the branch) and at a closed tip,
-    then held constant to the ends.
+    The voxel path is smoothed (moving average over about one lumen radius),
+    its branch points moved to where the branches' straight parts meet
+    (``relocate_junction``, over the branch point's inscribed radius), and
+    resampled evenly in arc length; a child starts at its parent's end, as
+    in a generated tree. The radius is the distance transform along the
+    voxel path, leaving out its ends inside the inscribed spheres of the
+    branch points (where the lumen is wider than the branch) and at a closed
+    tip, then held constant to the ends, and sampled at the same fractions
+    of the arc length.
 
     Returns:
       points: (nb, n_points, 3) float64, metres, world frame.
       radius: (nb, n_points) float64, metres.
     """
     nb = len(br.paths)
-    points = np.empty((nb, n_points, 3))
-    radius = np.empty((nb, n_points))
+    paths, profiles = [], []
     for b, path in enumerate(br.paths):
         p = origin + sk.coords[path] * spacing
         r = sk.radius[path]
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        s = _arc(p)
         med = float(np.median(r))
         lo = r[0] if br.parent[b] >= 0 else med
         hi = s[-1] - (r[-1] if br.children[b] else med)
@@ -330,7 +406,25 @@ def branch_geometry(
             inner = np.ones_like(s, bool)
         profile = np.interp(s, s[inner], ndimage.uniform_filter1d(r[inner], 3))
         window = max(3, int(round(med / spacing)))
-        points[b], radius[b] = _resample(_smooth(p, window), profile, n_points)
+        paths.append(_smooth(p, window))
+        profiles.append((s / max(s[-1], 1e-12), profile))
+    # Junctions, parents before children (br is breadth first); each from the
+    # smoothed paths as they stand, so a branch's start moves before its end.
+    for b in range(nb):
+        kids = br.children[b]
+        if len(kids) == 2:
+            reach = float(sk.radius[br.paths[b][-1]])
+            paths[b], new = relocate_junction(paths[b], [paths[k] for k in kids], reach)
+            for k, q in zip(kids, new, strict=True):
+                paths[k] = q
+    points = np.empty((nb, n_points, 3))
+    radius = np.empty((nb, n_points))
+    for b in range(nb):
+        p = paths[b]
+        s = _arc(p)
+        frac, profile = profiles[b]
+        points[b], _ = _resample(p, s, n_points)
+        radius[b] = np.interp(np.linspace(0.0, 1.0, n_points), frac, profile)
         if br.parent[b] >= 0:
             points[b, 0] = points[br.parent[b], -1]
     return points, radius

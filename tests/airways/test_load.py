@@ -289,3 +289,29 @@ def test_cli_errors_are_one_line(tmp_path):
         load_main([empty, "--spacing", "1", "--out", str(tmp_path / "x.nii")])
     with pytest.raises(SystemExit, match="does not exist"):
         load_main([str(tmp_path / "nope.nii.gz"), "--out", str(tmp_path / "x.npz")])
+
+
+def test_a_branch_point_moves_to_where_the_branches_meet():
+    # A Y whose skeleton, as thinning leaves it, runs 3 mm past the true branch
+    # point b = 0 before it splits, then bends onto the children's lines.
+    from jaxbroncho.airways.centerline import relocate_junction
+
+    mm = 1e-3
+    down = np.array([0.0, 0.0, -1.0])
+    t = np.linspace(0.0, 20.0, 81)[:, None] * mm
+    j = 3 * mm * down  # the skeleton's branch point
+    parent = np.concatenate([(20 * mm - t[:-1]) * -down, [j]])  # from z = 20 mm down
+    kids = []
+    for side in (1.0, -1.0):
+        u = np.array([side * np.sin(0.5), 0.0, -np.cos(0.5)])
+        line = t * u  # the true child centerline from b
+        bend = line[(np.linalg.norm(line, axis=1) > 5 * mm)]  # off the zone: on the line
+        kids.append(np.concatenate([[j], bend]))
+    new_parent, new_kids = relocate_junction(parent, kids, reach=2 * mm)
+    assert np.linalg.norm(new_parent[-1]) < 0.05 * mm
+    for k in new_kids:
+        np.testing.assert_allclose(k[0], new_parent[-1])
+    # Nothing to fit outside the zone: left as it was.
+    same_parent, same_kids = relocate_junction(parent[-3:], kids, reach=2 * mm)
+    assert np.array_equal(same_parent, parent[-3:])
+    assert all(np.array_equal(a, b) for a, b in zip(same_kids, kids, strict=True))
