@@ -67,7 +67,7 @@ def parse(argv=None):
                          "explorer episodes into the actor (not the paper's; reported apart; "
                          "default 0 = off)")
     ap.add_argument("--bc-epochs", type=int, default=None,
-                    help="passes of the warm start over the demonstrations (default 30)")
+                    help="passes of the warm start over the demonstrations (default 200)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")

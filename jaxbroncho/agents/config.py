@@ -193,7 +193,7 @@ class PPOConfig:
     explorer_trials: int = 8
     episode_actions: int = 0
     bc_trials: int = 0
-    bc_epochs: int = 30
+    bc_epochs: int = 200
     bc_lr: float = 1e-3
 
     def __post_init__(self):
