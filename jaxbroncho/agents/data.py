@@ -230,6 +230,19 @@ class Demos:
     def size(self) -> int:
         return int(self.action.shape[0])
 
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, action=self.action, ret=self.ret,
+                            **{"obs." + k.replace("/", "|"): v for k, v in self.obs.items()})
+        tmp.replace(path)
+
+    @staticmethod
+    def load(path: str | Path) -> Demos:
+        with np.load(path) as z:
+            obs = {k[4:].replace("|", "/"): z[k] for k in z.files if k.startswith("obs.")}
+            return Demos(obs=obs, action=z["action"], ret=z["ret"])
+
 
 def explorer_demos(env, trials: int, key: jax.Array, gamma: float, progress: bool = True,
                    policy: str = "explorer"):

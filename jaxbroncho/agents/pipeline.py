@@ -314,13 +314,23 @@ class Run:
 
     def bc_warm_start(self, params, norm):
         """The heads fitted to ``cfg.ppo.bc_trials`` explorer episodes (``agents.bc``);
-        its counts and losses in ``self.bc_stats``."""
+        its counts and losses in ``self.bc_stats``. The demonstrations are kept as
+        ``LOGDIR/demos.npz`` and reused while the settings they came from match."""
         from jaxbroncho.agents.bc import fit_heads
-        from jaxbroncho.agents.data import explorer_demos
+        from jaxbroncho.agents.data import Demos, explorer_demos
 
         c = self.cfg.ppo
-        demos, stats = explorer_demos(self.env, c.bc_trials, jax.random.fold_in(self.key, 7),
-                                      c.gamma, self.progress)
+        path, made = self.logdir / "demos.npz", self.logdir / "demos.json"
+        tag = {"trials": c.bc_trials, "gamma": c.gamma, "seed": self.cfg.seed,
+               "env": repr(self.env.config)}
+        saved = json.loads(made.read_text()) if made.exists() else {}
+        if path.exists() and saved.get("tag") == tag:
+            demos, stats = Demos.load(path), saved["stats"]
+        else:
+            demos, stats = explorer_demos(self.env, c.bc_trials,
+                                          jax.random.fold_in(self.key, 7), c.gamma, self.progress)
+            demos.save(path)
+            made.write_text(json.dumps({"tag": tag, "stats": stats}, indent=1))
         try:
             params, fit = fit_heads(self.agent, params, norm, demos, c.bc_epochs, 256, c.bc_lr,
                                     c.c1, jax.random.fold_in(self.key, 8), self.progress)

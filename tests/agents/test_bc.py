@@ -43,3 +43,20 @@ def test_fit_heads_clones_the_actions_and_leaves_the_encoder(tiny_run, pretraine
     moved = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)),
                          params["params"]["actor"], fitted["params"]["actor"])
     assert not all(jax.tree.leaves(moved))
+
+
+def test_demos_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    obs = {"pixels/frames": rng.integers(0, 255, (5, 3, 4, 4, 3), dtype=np.uint8),
+           "proprio": rng.normal(size=(5, 6)).astype(np.float32),
+           "action_mask": rng.random((5, 12)) > 0.2}
+    demos = Demos(obs=obs, action=np.arange(5, dtype=np.int32),
+                  ret=rng.normal(size=5).astype(np.float32))
+    demos.save(tmp_path / "demos.npz")
+    back = Demos.load(tmp_path / "demos.npz")
+    assert set(back.obs) == set(obs) and back.size == 5
+    for k in obs:
+        assert back.obs[k].dtype == obs[k].dtype
+        np.testing.assert_array_equal(back.obs[k], obs[k])
+    np.testing.assert_array_equal(back.action, demos.action)
+    np.testing.assert_array_equal(back.ret, demos.ret)
