@@ -36,6 +36,10 @@ def parse(argv=None):
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None, help="PPO budget in env steps")
     ap.add_argument("--envs", type=int, default=None, help="parallel PPO environments")
+    ap.add_argument("--lr", type=float, default=None,
+                    help="the actor's and critic's Adam learning rate (default 3e-4)")
+    ap.add_argument("--entropy", type=float, default=None,
+                    help="PPO's entropy bonus c2 (default 0.01)")
     ap.add_argument("--fusion", choices=FUSIONS, default=None)
     ap.add_argument("--modality", choices=MODALITIES, default=None,
                     help="both, vision (w/o P) or proprio (w/o V)")
@@ -104,6 +108,10 @@ def build_config(args):
         ppo["total_env_steps"] = args.steps
     if args.envs is not None:
         ppo["num_envs"] = args.envs
+    if args.lr is not None:
+        ppo["lr"] = args.lr
+    if args.entropy is not None:
+        ppo["c2"] = args.entropy
     if args.freeze_encoder:
         ppo["freeze_encoder"] = True
     if args.fine_tune_encoder:

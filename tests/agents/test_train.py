@@ -205,3 +205,14 @@ def test_restarts_from_policy_episodes(tiny_run):
     bad = states.replace(info={"other": states.info["truncation"]})
     with pytest.raises(ValueError, match="info keys"):
         wrapped.restart_spread(batch, jax.random.PRNGKey(2), 4, bad)
+
+
+def test_the_options_reach_the_config():
+    cfg = train.build_config(train.parse(
+        ["--envs", "8", "--lr", "1e-4", "--entropy", "0", "--bc-warm-start", "16",
+         "--bc-epochs", "5", "--episode-actions", "100", "--restart-share", "0.25"]))
+    p = cfg.ppo
+    assert (p.num_envs, p.lr, p.c2, p.bc_trials, p.bc_epochs, p.episode_actions,
+            p.restart_share) == (8, 1e-4, 0.0, 16, 5, 100, 0.25)
+    with pytest.raises(ValueError, match="bc_trials"):
+        train.build_config(train.parse(["--bc-warm-start", "-2"]))
