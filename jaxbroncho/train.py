@@ -72,6 +72,10 @@ def parse(argv=None):
                          "default 0 = off)")
     ap.add_argument("--bc-epochs", type=int, default=None,
                     help="passes of the warm start over the demonstrations (default 200)")
+    ap.add_argument("--bc-weight", type=float, default=None,
+                    help="keep imitating during PPO: the demonstrations' cross-entropy, at "
+                         "this weight times 0.99 per update, joins the PPO loss (DAPG; "
+                         "needs --bc-warm-start and a frozen encoder; default 0 = off)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
@@ -130,6 +134,8 @@ def build_config(args):
         ppo["bc_trials"] = args.bc_warm_start
     if args.bc_epochs is not None:
         ppo["bc_epochs"] = args.bc_epochs
+    if args.bc_weight is not None:
+        ppo["bc_weight"] = args.bc_weight
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:

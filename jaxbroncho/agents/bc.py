@@ -12,7 +12,11 @@ with the action mask applied to the logits as in PPO, and G the discounted
 return from the step to the episode's end, so that the critic starts near the
 values of a good policy and its first advantages do not tear the cloned
 policy apart. The encoder is not trained here: its states s are computed
-once. Results of runs with it are reported apart from the default's.
+once. With ``PPOConfig.bc_weight`` (``--bc-weight``) the imitation goes on
+during PPO, as in DAPG (Rajeswaran et al. 2018): the demonstrations'
+cross-entropy, at a weight that decays per update, joins the PPO loss
+(``ppo.make_update(demos=demo_arrays(...))``). Results of runs with either
+are reported apart from the default's.
 """
 
 from __future__ import annotations
@@ -45,6 +49,32 @@ def head_states(agent: Agent, params, norm: Normaliser, obs: dict, chunk: int = 
     return np.concatenate(out)
 
 
+def _arrays(agent: Agent, params, norm: Normaliser, demos: Demos):
+    """(dict of host arrays ``state`` (M, D) head inputs, ``action`` (M,), ``ret``
+    (M,) and, if the agent masks, ``mask`` (M, 12); kept (N,) bool): the
+    demonstrations whose action the mask allows."""
+    data = {"state": head_states(agent, params, norm, demos.obs),
+            "action": demos.action, "ret": demos.ret}
+    mask = action_mask(agent, demos.obs)
+    if mask is None:
+        return data, np.ones(demos.size, bool)
+    mask = np.asarray(mask, bool)
+    ok = mask[np.arange(demos.size), demos.action]
+    data = {k: v[ok] for k, v in data.items()}
+    data["mask"] = mask[ok]
+    return data, ok
+
+
+def demo_arrays(agent: Agent, params, norm: Normaliser, demos: Demos) -> dict:
+    """The demonstrations as PPO's demonstration term reads them
+    (``ppo.make_update(demos=...)``): device arrays ``state``, ``action`` and
+    ``mask`` (as ``_arrays``; the encoder frozen, so computed once)."""
+    data, _ = _arrays(agent, params, norm, demos)
+    if data["action"].shape[0] == 0:
+        raise ValueError("behaviour cloning: every demonstrated action is masked")
+    return {k: jnp.asarray(v) for k, v in data.items() if k != "ret"}
+
+
 def bc_loss(agent: Agent, params, batch: dict, c1: float):
     """(() loss, parts) of one minibatch: ``state`` (M, D), ``mask`` (M, 12) bool or
     absent, ``action`` (M,) int, ``ret`` (M,) float."""
@@ -72,16 +102,7 @@ def fit_heads(agent: Agent, params, norm: Normaliser, demos: Demos, epochs: int,
     if demos.size == 0:
         raise ValueError("behaviour cloning: no demonstrations (no explorer episode "
                          "succeeded); use more --bc-warm-start trials")
-    data = {"state": head_states(agent, params, norm, demos.obs),
-            "action": demos.action, "ret": demos.ret}
-    mask = action_mask(agent, demos.obs)
-    if mask is not None:
-        mask = np.asarray(mask, bool)
-        ok = mask[np.arange(demos.size), demos.action]
-        data = {k: v[ok] for k, v in data.items()}
-        data["mask"] = mask[ok]
-    else:
-        ok = np.ones(demos.size, bool)
+    data, ok = _arrays(agent, params, norm, demos)
     n = data["action"].shape[0]
     if n == 0:
         raise ValueError("behaviour cloning: every demonstrated action is masked")

@@ -168,6 +168,12 @@ class PPOConfig:
       look-ahead explorer episodes, and the critic to their discounted returns
       (``agents.bc``; the encoder is not trained by it). Reported apart.
     bc_epochs, bc_lr: its passes over the demonstrations and Adam learning rate.
+    bc_weight, bc_decay: keep imitating during PPO (as DAPG does, Rajeswaran et
+      al. 2018): every SGD step adds ``bc_weight * bc_decay ** update`` times
+      the cross-entropy of the policy on a minibatch of the warm start's
+      demonstrations to the PPO loss, so the first updates, driven by a
+      critic that does not know the policy yet, cannot unlearn what was
+      cloned (0 = off; needs ``bc_trials`` and a frozen encoder).
     """
 
     num_envs: int = 256
@@ -195,6 +201,8 @@ class PPOConfig:
     bc_trials: int = 0
     bc_epochs: int = 200
     bc_lr: float = 1e-3
+    bc_weight: float = 0.0
+    bc_decay: float = 0.99
 
     def __post_init__(self):
         c = "PPOConfig"
@@ -227,6 +235,13 @@ class PPOConfig:
         _check(c, "bc_trials", self.bc_trials, 0, 4096, int)
         _check(c, "bc_epochs", self.bc_epochs, 1, 10_000, int)
         _check(c, "bc_lr", self.bc_lr, 1e-8, 1.0)
+        _check(c, "bc_weight", self.bc_weight, 0.0, 1e3)
+        _check(c, "bc_decay", self.bc_decay, 0.0, 1.0)
+        if self.bc_weight and not self.bc_trials:
+            raise ValueError(f"{c}.bc_weight needs bc_trials > 0 (the demonstrations)")
+        if self.bc_weight and not self.encoder_frozen:
+            raise ValueError(f"{c}.bc_weight needs a frozen encoder (the demonstrations' "
+                             "states are computed once)")
         if self.restart_source == "explorer" and not self.restart_share:
             raise ValueError(f"{c}.restart_source 'explorer' needs restart_share > 0 "
                              "(the share of episodes that start from the explorer's states)")

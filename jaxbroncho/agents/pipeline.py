@@ -312,11 +312,10 @@ class Run:
         states, self.start_stats = self._compiled["starts"]
         return states
 
-    def bc_warm_start(self, params, norm):
-        """The heads fitted to ``cfg.ppo.bc_trials`` explorer episodes (``agents.bc``);
-        its counts and losses in ``self.bc_stats``. The demonstrations are kept as
-        ``LOGDIR/demos.npz`` and reused while the settings they came from match."""
-        from jaxbroncho.agents.bc import fit_heads
+    def demonstrations(self):
+        """(``Demos``, stats) of ``cfg.ppo.bc_trials`` look-ahead explorer episodes
+        (``data.explorer_demos``), kept as ``LOGDIR/demos.npz`` and reused while the
+        settings they came from match."""
         from jaxbroncho.agents.data import Demos, explorer_demos
 
         c = self.cfg.ppo
@@ -325,12 +324,19 @@ class Run:
                "env": repr(self.env.config)}
         saved = json.loads(made.read_text()) if made.exists() else {}
         if path.exists() and saved.get("tag") == tag:
-            demos, stats = Demos.load(path), saved["stats"]
-        else:
-            demos, stats = explorer_demos(self.env, c.bc_trials,
-                                          jax.random.fold_in(self.key, 7), c.gamma, self.progress)
-            demos.save(path)
-            made.write_text(json.dumps({"tag": tag, "stats": stats}, indent=1))
+            return Demos.load(path), saved["stats"]
+        demos, stats = explorer_demos(self.env, c.bc_trials, jax.random.fold_in(self.key, 7),
+                                      c.gamma, self.progress)
+        demos.save(path)
+        made.write_text(json.dumps({"tag": tag, "stats": stats}, indent=1))
+        return demos, stats
+
+    def bc_warm_start(self, params, norm, demos, stats):
+        """The heads fitted to the demonstrations (``agents.bc.fit_heads``); the
+        counts and losses in ``self.bc_stats``."""
+        from jaxbroncho.agents.bc import fit_heads
+
+        c = self.cfg.ppo
         try:
             params, fit = fit_heads(self.agent, params, norm, demos, c.bc_epochs, 256, c.bc_lr,
                                     c.c1, jax.random.fold_in(self.key, 8), self.progress)
@@ -373,13 +379,22 @@ class Run:
         c = self.cfg.ppo
         mgr = ckpt.manager(self.logdir)
         resuming = resume and mgr.latest_step() is not None
-        if c.bc_trials and not resuming:  # a resumed run's checkpoint holds the cloned heads
-            params = self.bc_warm_start(params, norm)
+        demo_data = None
+        if c.bc_trials:
+            demos, stats = self.demonstrations()
+            if not resuming:  # a resumed run's checkpoint holds the cloned heads
+                params = self.bc_warm_start(params, norm, demos, stats)
+            if c.bc_weight:  # the frozen encoder's states of the demonstrations, once
+                from jaxbroncho.agents.bc import demo_arrays
+
+                demo_data = demo_arrays(self.agent, params, norm, demos)
+            del demos
         ts = self.init_train_state(params, norm)
         if resuming:
             ts = _committed(ckpt.restore(mgr, mgr.latest_step(), ts))
         update = self._jit("update", lambda: make_update(
-            self.agent, self.wrapper(), c, make_optimizer(c, params), self.restart_sources()))
+            self.agent, self.wrapper(), c, make_optimizer(c, params), self.restart_sources(),
+            demo_data))
         logger = Logger(self.logdir, resume)
         total = c.updates
         start = int(ts.update)

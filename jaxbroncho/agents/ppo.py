@@ -176,15 +176,25 @@ def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig
                    "loss/approx_kl": approx_kl, "loss/clip_frac": clip_frac}
 
 
+def demo_loss(agent: Agent, params, demos: dict, idx):
+    """() mean cross-entropy of the policy on the demonstrations ``idx`` (M,) of
+    ``demos`` (``state`` (N, D) head inputs, ``action`` (N,), ``mask`` (N, 12))."""
+    logits, _ = heads_apply(agent, params, demos["state"][idx])
+    logits = masked(logits, demos["mask"][idx] if "mask" in demos else None)
+    logp = jax.nn.log_softmax(logits)
+    return -jnp.mean(jnp.take_along_axis(logp, demos["action"][idx][:, None], axis=1))
+
+
 def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransformation,
-                sources=None):
+                sources=None, demos=None):
     """The pure update function: refresh the resets, roll out, GAE, SGD.
 
     ``wrapper`` is the batched auto-reset env (``env.wrappers.CachedAutoReset``:
     ``step(state, action (B,))``, ``refresh(state, key)`` and, with
     ``cfg.restart_share``, ``restart_spread(state, key, count, sources)``);
     ``sources``: the batched states restarts copy (``data.explorer_starts``),
-    or None for the running episodes.
+    or None for the running episodes. ``demos``: for ``cfg.bc_weight``, the
+    demonstrations' head inputs (dict of ``state``, ``action``, ``mask``).
     Returns ``update(ts) -> (ts, metrics)`` with per-update scalars: the
     mean loss parts, ``rollout/reward`` (mean per step), and over the episodes
     from a reset that ended in this rollout ``episodes``, ``success`` (count),
@@ -241,23 +251,42 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
                    "reward": nxt.reward, "done": done, "trunc": trunc, "v_final": v_final})
         return (params, norm, nxt, key, ep_ret), (tr, stats)
 
-    def sgd(params, opt_state, norm, data, key):
+    use_demos = demos is not None and cfg.bc_weight > 0
+
+    def sgd(params, opt_state, norm, data, key, bc_weight):
         flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), data)
+
+        def loss(p, mb, k):
+            total, parts = ppo_loss(agent, p, norm, mb, cfg)
+            if use_demos:  # DAPG's term: the demonstrations' cross-entropy
+                n = demos["action"].shape[0]
+                bc = demo_loss(agent, p, demos, jax.random.randint(
+                    k, (mb["action"].shape[0],), 0, n))
+                parts["loss/demo_ce"] = bc
+                total = total + bc_weight * bc
+            return total, parts
 
         def epoch(carry, k):
             params, opt_state = carry
+            if use_demos:
+                k, k_demo = jax.random.split(k)
             perm = jax.random.permutation(k, T * B)
             mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, -1) + x.shape[1:]), flat)
+            # Only with demonstrations are keys drawn for them, so the default
+            # run's random stream stays as it was.
+            keys = jax.random.split(k_demo, n_mb) if use_demos else jnp.zeros((n_mb, 2),
+                                                                                jnp.uint32)
 
-            def step(carry, mb):
+            def step(carry, xs):
+                mb, kd = xs
                 params, opt_state = carry
                 (_, parts), g = jax.value_and_grad(
-                    lambda p: ppo_loss(agent, p, norm, mb, cfg), has_aux=True)(params)
+                    lambda p: loss(p, mb, kd), has_aux=True)(params)
                 upd, opt_state = tx.update(g, opt_state, params)
                 parts["grad_norm"] = optax.global_norm(g)
                 return (optax.apply_updates(params, upd), opt_state), parts
 
-            return jax.lax.scan(step, (params, opt_state), mbs, unroll=True)
+            return jax.lax.scan(step, (params, opt_state), (mbs, keys), unroll=True)
 
         # Both loops unrolled: XLA:CPU runs the CNN's gradient convolutions
         # inside a while loop's body ~14x slower than the same ops outside
@@ -280,7 +309,10 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
                           last_value, cfg.gamma, cfg.gae_lambda)
         data = {"action": tr["action"], "logp": tr["logp"], "adv": adv, "target": target}
         data.update({k: tr[k] for k in ("state", "mask", "obs") if k in tr})
-        params, opt_state, parts = sgd(ts.params, ts.opt_state, ts.norm, data, k_sgd)
+        bc_weight = cfg.bc_weight * cfg.bc_decay ** ts.update.astype(jnp.float32)
+        params, opt_state, parts = sgd(ts.params, ts.opt_state, ts.norm, data, k_sgd, bc_weight)
+        if use_demos:
+            parts["loss/demo_weight"] = bc_weight
         metrics = {k: jnp.sum(v) for k, v in stats.items() if k != "reward"}
         metrics["rollout/reward"] = jnp.mean(stats["reward"])
         metrics.update(parts)

@@ -188,6 +188,8 @@ def test_frozen_encoder_stays():
     (lambda: dict(ppo=PPOConfig(num_envs=3, rollout_steps=5, minibatches=2)), "divisible"),
     (lambda: dict(ppo=PPOConfig(bc_trials=-1)), "bc_trials"),
     (lambda: dict(ppo=PPOConfig(bc_epochs=0)), "bc_epochs"),
+    (lambda: dict(ppo=PPOConfig(bc_weight=1.0)), "needs bc_trials"),
+    (lambda: dict(ppo=PPOConfig(bc_weight=1.0, bc_trials=4)), "frozen encoder"),
     (lambda: dict(preset="huge"), "preset"),
     (lambda: dict(eval_trials=0), "eval_trials"),
 ])

@@ -64,3 +64,38 @@ def test_ppo_learns_the_corridor(freeze):
     same = jax.tree.map(np.array_equal, params["params"]["encoder"],
                         ts.params["params"]["encoder"])
     assert all(jax.tree.leaves(same)) == freeze
+
+
+def test_the_demonstration_term_pulls_the_policy_to_the_demonstrations():
+    """``bc_weight``: every SGD step adds the cross-entropy on the demonstrations;
+    weighted strongly, it makes the policy take the demonstrated action (here
+    action 3, away from the goal) against the reward, and its loss falls."""
+    from jaxbroncho.agents.bc import demo_arrays
+    from jaxbroncho.agents.data import Demos
+
+    cfg = preset("tiny")
+    ppo = dataclasses.replace(cfg.ppo, num_envs=8, rollout_steps=8, epochs=2, minibatches=2,
+                              lr=1e-3, hidden=32, layers=2, freeze_encoder=True,
+                              mask_actions=True, bc_trials=1, bc_weight=10.0, bc_decay=1.0)
+    agent = Agent(cfg.encoder, SIZE, 3 * N_BACKBONE, ppo.hidden, ppo.layers, mask_actions=True)
+    params = init_params(agent, cfg, jax.random.PRNGKey(0))
+    wrapper = CachedAutoReset(Corridor())
+    tx = make_optimizer(ppo, params)
+    norm = Normaliser(jnp.zeros(3 * N_BACKBONE), jnp.ones(3 * N_BACKBONE))
+    obs = Corridor().reset(None).obs
+    many = {k: np.repeat(np.asarray(v)[None], 32, 0) for k, v in obs.items()}
+    demos = demo_arrays(agent, params, norm, Demos(obs=many, action=np.full(32, 3, np.int32),
+                                                   ret=np.zeros(32, np.float32)))
+    ts = TrainState(params=params, opt_state=tx.init(params),
+                    env_state=wrapper.reset(jax.random.split(jax.random.PRNGKey(1), 8)),
+                    norm=norm, key=jax.random.PRNGKey(2), update=jnp.zeros((), jnp.int32),
+                    env_steps=jnp.zeros((), jnp.int32), ep_return=jnp.zeros(8))
+    update = jax.jit(make_update(agent, wrapper, ppo, tx, demos=demos))
+    ce = []
+    for _ in range(15):
+        ts, m = update(ts)
+        ce.append(float(m["loss/demo_ce"]))
+    assert float(m["loss/demo_weight"]) == 10.0
+    assert ce[-1] < 0.2 * ce[0], ce
+    logits, _ = agent.apply(ts.params, obs["pixels/frames"][None], obs["proprio"][None])
+    assert int(jnp.argmax(logits[0])) == 3
