@@ -49,6 +49,16 @@ class Normaliser:
                           std=jnp.asarray(np.maximum(p.std(0), 1e-3), jnp.float32))
 
 
+def save_npz(path: str | Path, **arrays) -> None:
+    """Write ``arrays`` as a compressed ``.npz`` at ``path`` (folders made), through a
+    temporary file, so that an interrupted save never leaves a truncated file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
 @struct.dataclass
 class Dataset:
     """frames (N, 3, H, W, 3) uint8; next_frame (N, H, W, 3) uint8; proprio (N, 3 n) float32."""
@@ -62,12 +72,7 @@ class Dataset:
         return int(self.frames.shape[0])
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, frames=self.frames, next_frame=self.next_frame,
-                            proprio=self.proprio)
-        tmp.replace(path)
+        save_npz(path, frames=self.frames, next_frame=self.next_frame, proprio=self.proprio)
 
     @staticmethod
     def load(path: str | Path) -> Dataset:
@@ -231,11 +236,8 @@ class Demos:
         return int(self.action.shape[0])
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, action=self.action, ret=self.ret,
-                            **{"obs." + k.replace("/", "|"): v for k, v in self.obs.items()})
-        tmp.replace(path)
+        save_npz(path, action=self.action, ret=self.ret,
+                 **{"obs." + k.replace("/", "|"): v for k, v in self.obs.items()})
 
     @staticmethod
     def load(path: str | Path) -> Demos:
