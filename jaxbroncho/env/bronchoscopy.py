@@ -2,7 +2,8 @@
 
 POMDP of the paper (section III-B): the observation is the three latest
 endoscope frames and the robot's backbone points (and, for a policy that
-wants it, which actions are not spent at a limit); the action one of the 12
+wants it, which actions are not spent at a limit or blocked against the
+wall); the action one of the 12
 discrete actuations; the reward Eq. 1-5. One step is a pipeline of stages:
 
     robot  = physics.apply_action(...)   # actuation command, clipped
@@ -43,12 +44,15 @@ from jaxbroncho.env.reward import (
     safe_norm,
 )
 from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
-from jaxbroncho.physics.actuation import clip_actuation
+from jaxbroncho.physics.actuation import action_delta, clip_actuation
 from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
 
 NUM_ACTIONS = physics.NUM_ACTIONS
 SHEATH_ACTIONS = 6  # actions 0..5 drive the sheath, 6..11 the endoscope
 PRIOR_GENERATION = 3  # the convenience prior switches tubes at this generation
+# An action that moves the actuation by less than this fraction of its step is
+# spent: at a limit (``physics.action_moves``) or blocked against the wall.
+BLOCKED_FRACTION = 0.25
 
 
 @struct.dataclass
@@ -73,6 +77,12 @@ class EnvState:
         a caller may drop, holds a second use of the shaded image).
       restarted: () bool: the episode began from another episode's state
         (``BronchoEnv.restart``, a training curriculum), not from a reset.
+      blocked: (12,) bool: the actions found blocked since the robot last
+        moved: each moved the actuation by less than a quarter of its step
+        (it stalled against the wall, ``physics.solve``). From an unchanged
+        state the quasi-static step would stall the same way again, so the
+        ``action_mask`` leaves them out; the first action that moves the
+        robot clears the set. All False on reset.
     """
 
     robot: physics.RobotState
@@ -88,6 +98,7 @@ class EnvState:
     last_action: jax.Array
     brightness: jax.Array
     restarted: jax.Array
+    blocked: jax.Array
 
 
 class BronchoEnv(Env):
@@ -231,6 +242,7 @@ class BronchoEnv(Env):
             last_action=jnp.asarray(-1, jnp.int32),
             brightness=brightness,
             restarted=jnp.zeros((), bool),
+            blocked=jnp.zeros(NUM_ACTIONS, bool),
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -314,6 +326,12 @@ class BronchoEnv(Env):
         # The stall cost: the actuators stalled at their force limit against the wall.
         terms["r_s"] = -robot.stalled.astype(reward.dtype)
         reward = reward + cfg.w_stall * terms["r_s"]
+        # An action that stalled before a quarter of its step (or was clipped to
+        # a no-op) joins the blocked set; one that moved the robot clears it.
+        step_size = safe_norm(action_delta(model, action, robot.theta.dtype))
+        moved = safe_norm(robot.actuation.vector - es.robot.actuation.vector)
+        blocked = jnp.where(moved < BLOCKED_FRACTION * step_size,
+                            es.blocked | (jnp.arange(NUM_ACTIONS) == action), False)
         steps = es.steps + 1
         numerical = robot.nonfinite
         timeout = (steps >= cfg.max_actions) & (reason == EXIT_NONE)
@@ -335,6 +353,7 @@ class BronchoEnv(Env):
             reason=reason,
             last_action=action.astype(jnp.int32),
             brightness=brightness,
+            blocked=blocked,
         )
         info = dict(state.info)
         info.update(truncation=truncation, action_clipped=clipped.astype(jnp.float32), terms=terms)
@@ -372,11 +391,16 @@ class BronchoEnv(Env):
         """(12,) bool: the actions that would still move the robot's actuation
         (``physics.action_moves``): False for one at its limit, which the step
         would clip to a no-op (the sheath bend at its 1.57 rad disc, the
-        endoscope at its full extension). Under ``prior`` an action is judged
-        by the action it is mapped to. The observation's ``action_mask``; a
-        policy may use it to leave spent actions out (``PPOConfig.mask_actions``).
+        endoscope at its full extension), and for one found blocked against
+        the wall since the robot last moved (``EnvState.blocked``; if that
+        leaves none, the blocked ones count again). Under ``prior`` an action
+        is judged by the action it is mapped to. The observation's
+        ``action_mask``; a policy may use it to leave spent actions out
+        (``PPOConfig.mask_actions``).
         """
-        moves = physics.action_moves(model, es.robot.actuation)
+        moves = physics.action_moves(model, es.robot.actuation, BLOCKED_FRACTION)
+        free = moves & ~es.blocked
+        moves = jnp.where(jnp.any(free), free, moves)
         if self.config.prior:
             moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
         return moves

@@ -240,6 +240,39 @@ def test_stall_cost_by_hand(prior_env, first_state):
     assert any(stalled), "the bent sheath should stall on the wall"
 
 
+def test_blocked_actions_leave_the_mask_until_the_robot_moves(env, jitted, first_state):
+    """The sheath bent on towards the trachea's wall: the bend that stalls before a
+    quarter of its 0.2 rad step joins ``blocked`` and leaves the observed mask,
+    and from that state the same bend stalls again (the quasi-static step is a
+    function of the state). Bending back, which moves the robot, clears the set
+    and the bend is offered again."""
+    from jaxbroncho.physics import action_moves
+
+    quarter = 0.25 * env.robot_config.step_bend
+    step = jitted[1]
+    s = first_state
+    for _ in range(8):
+        before = s.pipeline_state.robot.actuation.sheath_bend[0]
+        s = step(s, jnp.int32(2))
+        if float(s.pipeline_state.robot.actuation.sheath_bend[0] - before) < quarter:
+            break
+        assert not np.asarray(s.pipeline_state.blocked).any()  # a bend that moves
+    else:
+        raise AssertionError("bending the sheath on should stall on the trachea's wall")
+    es = s.pipeline_state
+    assert bool(es.robot.stalled)
+    assert np.flatnonzero(np.asarray(es.blocked)).tolist() == [2]
+    model = env.robot_model(es.stiffness)
+    limits = np.asarray(action_moves(model, es.robot.actuation))
+    np.testing.assert_array_equal(np.asarray(s.obs["action_mask"]), limits & (np.arange(12) != 2))
+    again = step(s, jnp.int32(2)).pipeline_state
+    assert float(again.robot.actuation.sheath_bend[0] - es.robot.actuation.sheath_bend[0]) < quarter
+    assert np.flatnonzero(np.asarray(again.blocked)).tolist() == [2]
+    back = step(s, jnp.int32(3))
+    assert not np.asarray(back.pipeline_state.blocked).any()
+    assert bool(back.obs["action_mask"][2])
+
+
 def test_prior_through_step(env, jitted, first_state, prior_env):
     """With prior=True, step moves the tube the prior allows: before generation 3 an
     endoscope bend moves the robot exactly as the sheath's same bend does without the
