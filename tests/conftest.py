@@ -54,6 +54,10 @@ GROUPS = {
     "tests/env/test_aea.py": "env-session",
     "tests/physics/test_physics.py": "physics",
     "tests/physics/test_chain_solve.py": "physics",
+    # The agent files that train the tiny run share it and its pretraining
+    # (tests/agents/conftest.py: about 2 minutes, built once instead of twice).
+    "tests/agents/test_train.py": "agents-run",
+    "tests/agents/test_bc.py": "agents-run",
     # The viewer's files share one jitted session and one viser server.
     "tests/viewer/test_session.py": "viewer-session",
     "tests/viewer/test_server.py": "viewer-session",
@@ -62,7 +66,7 @@ GROUPS = {
 HEAVIEST_FIRST = [
     "env-session",
     "tests/env/test_rollout.py",
-    "tests/agents/test_train.py",
+    "agents-run",
     "tests/env/test_wrappers.py",
     "physics",
     "viewer-session",

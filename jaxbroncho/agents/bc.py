@@ -15,8 +15,8 @@ policy apart. The encoder is not trained here: its states s are computed
 once. With ``PPOConfig.bc_weight`` (``--bc-weight``) the imitation goes on
 during PPO, as in DAPG (Rajeswaran et al. 2018): the demonstrations'
 cross-entropy, at a weight that decays per update, joins the PPO loss
-(``ppo.make_update(demos=demo_arrays(...))``). Results of runs with either
-are reported apart from the default's.
+(``ppo.make_update(demos=...)``, from the same ``demo_arrays``). Results of
+runs with either are reported apart from the default's.
 """
 
 from __future__ import annotations
@@ -28,7 +28,13 @@ import optax
 
 from jaxbroncho.agents.data import Demos, Normaliser
 from jaxbroncho.agents.networks import Agent
-from jaxbroncho.agents.ppo import action_mask, encode_apply, heads_apply, masked
+from jaxbroncho.agents.ppo import (
+    action_mask,
+    encode_apply,
+    heads_apply,
+    masked,
+    masked_cross_entropy,
+)
 from jaxbroncho.agents.pretrain import labels
 
 
@@ -49,63 +55,56 @@ def head_states(agent: Agent, params, norm: Normaliser, obs: dict, chunk: int = 
     return np.concatenate(out)
 
 
-def _arrays(agent: Agent, params, norm: Normaliser, demos: Demos):
-    """(dict of host arrays ``state`` (M, D) head inputs, ``action`` (M,), ``ret``
-    (M,) and, if the agent masks, ``mask`` (M, 12); kept (N,) bool): the
-    demonstrations whose action the mask allows."""
+def demo_arrays(agent: Agent, params, norm: Normaliser, demos: Demos) -> dict:
+    """The demonstrations as the fit (``fit_heads``) and PPO's demonstration term
+    (``ppo.make_update(demos=...)``) read them: device arrays ``state`` (M, D)
+    head inputs, ``action`` (M,), ``ret`` (M,) and, if the agent masks, ``mask``
+    (M, 12), over the M steps whose demonstrated action the mask allows (a
+    clipped or blocked no-op the policy could not take is left out), and
+    ``dropped``, how many were left out. The encoder is not trained on them, so
+    the states are computed once."""
+    if demos.size == 0:
+        raise ValueError("behaviour cloning: no demonstrations (no explorer episode "
+                         "succeeded); use more --bc-warm-start trials")
     data = {"state": head_states(agent, params, norm, demos.obs),
             "action": demos.action, "ret": demos.ret}
     mask = action_mask(agent, demos.obs)
-    if mask is None:
-        return data, np.ones(demos.size, bool)
-    mask = np.asarray(mask, bool)
-    ok = mask[np.arange(demos.size), demos.action]
-    data = {k: v[ok] for k, v in data.items()}
-    data["mask"] = mask[ok]
-    return data, ok
-
-
-def demo_arrays(agent: Agent, params, norm: Normaliser, demos: Demos) -> dict:
-    """The demonstrations as PPO's demonstration term reads them
-    (``ppo.make_update(demos=...)``): device arrays ``state``, ``action`` and
-    ``mask`` (as ``_arrays``; the encoder frozen, so computed once)."""
-    data, _ = _arrays(agent, params, norm, demos)
+    ok = np.ones(demos.size, bool)
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+        ok = mask[np.arange(demos.size), demos.action]
+        data = {k: v[ok] for k, v in data.items()}
+        data["mask"] = mask[ok]
     if data["action"].shape[0] == 0:
         raise ValueError("behaviour cloning: every demonstrated action is masked")
-    return {k: jnp.asarray(v) for k, v in data.items() if k != "ret"}
+    return {**{k: jnp.asarray(v) for k, v in data.items()}, "dropped": int((~ok).sum())}
 
 
 def bc_loss(agent: Agent, params, batch: dict, c1: float):
     """(() loss, parts) of one minibatch: ``state`` (M, D), ``mask`` (M, 12) bool or
     absent, ``action`` (M,) int, ``ret`` (M,) float."""
     logits, value = heads_apply(agent, params, batch["state"])
-    logits = masked(logits, batch.get("mask"))
-    logp = jax.nn.log_softmax(logits)
-    ce = -jnp.mean(jnp.take_along_axis(logp, batch["action"][:, None], axis=1))
+    ce = masked_cross_entropy(logits, batch.get("mask"), batch["action"])
     vloss = 0.5 * jnp.mean((value - batch["ret"]) ** 2)
-    acc = jnp.mean((jnp.argmax(logits, -1) == batch["action"]).astype(jnp.float32))
+    acc = jnp.mean((jnp.argmax(masked(logits, batch.get("mask")), -1) == batch["action"])
+                   .astype(jnp.float32))
     return ce + c1 * vloss, {"ce": ce, "value_loss": vloss, "accuracy": acc}
 
 
-def fit_heads(agent: Agent, params, norm: Normaliser, demos: Demos, epochs: int, batch: int,
-              lr: float, c1: float, key: jax.Array, progress: bool = True):
-    """Behaviour cloning of ``demos`` into the actor (and the critic onto their
-    returns); the encoder's weights are left as they are.
+def fit_heads(agent: Agent, params, demos: dict, epochs: int, batch: int, lr: float,
+              c1: float, key: jax.Array, progress: bool = True):
+    """Behaviour cloning of the demonstrations ``demos`` (``demo_arrays``) into the
+    actor (and the critic onto their returns); the encoder's weights are left as
+    they are.
 
-    Steps whose demonstrated action the mask rules out (a clipped no-op the
-    policy could not take) are left out. Returns (params, stats: ``samples``,
-    ``dropped``, and ``ce``, ``accuracy`` and ``value_loss`` over all the samples
-    before (``*_before``) and after the fit).
+    Returns (params, stats: ``samples``, ``dropped``, and ``ce``, ``accuracy``
+    and ``value_loss`` over all the samples before (``*_before``) and after the
+    fit).
     """
     from tqdm import tqdm
 
-    if demos.size == 0:
-        raise ValueError("behaviour cloning: no demonstrations (no explorer episode "
-                         "succeeded); use more --bc-warm-start trials")
-    data, ok = _arrays(agent, params, norm, demos)
+    data = {k: v for k, v in demos.items() if k != "dropped"}
     n = data["action"].shape[0]
-    if n == 0:
-        raise ValueError("behaviour cloning: every demonstrated action is masked")
     mb = min(batch, n)
     steps = n // mb
     tx = optax.multi_transform({"train": optax.adam(lr, eps=1e-5), "frozen": optax.set_to_zero()},
@@ -130,10 +129,9 @@ def fit_heads(agent: Agent, params, norm: Normaliser, demos: Demos, epochs: int,
         (params, opt), _ = jax.lax.scan(step, (params, opt), mbs)
         return params, opt
 
-    data = jax.tree.map(jnp.asarray, data)
     before = {f"{k}_before": float(v) for k, v in evaluate(params, data).items()}
     for k in tqdm(jax.random.split(key, epochs), desc="behaviour cloning",
                   disable=not progress, leave=False):
         params, opt = epoch(params, opt, data, k)
     after = {k: float(v) for k, v in evaluate(params, data).items()}
-    return params, {"samples": int(n), "dropped": int((~ok).sum()), **before, **after}
+    return params, {"samples": int(n), "dropped": demos["dropped"], **before, **after}

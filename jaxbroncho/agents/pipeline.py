@@ -331,18 +331,26 @@ class Run:
         made.write_text(json.dumps({"tag": tag, "stats": stats}, indent=1))
         return demos, stats
 
-    def bc_warm_start(self, params, norm, demos, stats):
-        """The heads fitted to the demonstrations (``agents.bc.fit_heads``); the
-        counts and losses in ``self.bc_stats``."""
-        from jaxbroncho.agents.bc import fit_heads
+    def demo_arrays(self, params, norm, demos, stats) -> dict:
+        """The demonstrations' head inputs (``agents.bc.demo_arrays``), computed once
+        for the warm start's fit and the DAPG term; an error names how many
+        explorer episodes succeeded."""
+        from jaxbroncho.agents.bc import demo_arrays
 
-        c = self.cfg.ppo
         try:
-            params, fit = fit_heads(self.agent, params, norm, demos, c.bc_epochs, 256, c.bc_lr,
-                                    c.c1, jax.random.fold_in(self.key, 8), self.progress)
+            return demo_arrays(self.agent, params, norm, demos)
         except ValueError as err:
             raise ValueError(f"{err} ({stats['successes']} of {stats['trials']} "
                              "explorer episodes succeeded)") from None
+
+    def bc_warm_start(self, params, data, stats):
+        """The heads fitted to the demonstrations ``data`` (``demo_arrays``;
+        ``agents.bc.fit_heads``); the counts and losses in ``self.bc_stats``."""
+        from jaxbroncho.agents.bc import fit_heads
+
+        c = self.cfg.ppo
+        params, fit = fit_heads(self.agent, params, data, c.bc_epochs, 256, c.bc_lr, c.c1,
+                                jax.random.fold_in(self.key, 8), self.progress)
         self.bc_stats = {**stats, **fit}
         return params
 
@@ -382,13 +390,15 @@ class Run:
         demo_data = None
         if c.bc_trials:
             demos, stats = self.demonstrations()
-            if not resuming:  # a resumed run's checkpoint holds the cloned heads
-                params = self.bc_warm_start(params, norm, demos, stats)
-            if c.bc_weight:  # the frozen encoder's states of the demonstrations, once
-                from jaxbroncho.agents.bc import demo_arrays
-
-                demo_data = demo_arrays(self.agent, params, norm, demos)
+            # The heads' inputs depend on the encoder alone, which neither the
+            # fit nor (frozen) the DAPG term trains: computed once for both.
+            data = self.demo_arrays(params, norm, demos, stats)
             del demos
+            if not resuming:  # a resumed run's checkpoint holds the cloned heads
+                params = self.bc_warm_start(params, data, stats)
+            if c.bc_weight:
+                demo_data = {k: v for k, v in data.items() if k not in ("ret", "dropped")}
+            del data
         ts = self.init_train_state(params, norm)
         if resuming:
             ts = _committed(ckpt.restore(mgr, mgr.latest_step(), ts))

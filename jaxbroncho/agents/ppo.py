@@ -176,13 +176,19 @@ def ppo_loss(agent: Agent, params, norm: Normaliser, batch: dict, cfg: PPOConfig
                    "loss/approx_kl": approx_kl, "loss/clip_frac": clip_frac}
 
 
+def masked_cross_entropy(logits, mask, action):
+    """() mean cross-entropy of ``action`` (M,) int under ``logits`` (M, 12), the
+    actions where ``mask`` (M, 12) bool (or None) is False left out."""
+    logp = jax.nn.log_softmax(masked(logits, mask))
+    return -jnp.mean(jnp.take_along_axis(logp, action[:, None], axis=1))
+
+
 def demo_loss(agent: Agent, params, demos: dict, idx):
     """() mean cross-entropy of the policy on the demonstrations ``idx`` (M,) of
     ``demos`` (``state`` (N, D) head inputs, ``action`` (N,), ``mask`` (N, 12))."""
     logits, _ = heads_apply(agent, params, demos["state"][idx])
-    logits = masked(logits, demos["mask"][idx] if "mask" in demos else None)
-    logp = jax.nn.log_softmax(logits)
-    return -jnp.mean(jnp.take_along_axis(logp, demos["action"][idx][:, None], axis=1))
+    return masked_cross_entropy(logits, demos["mask"][idx] if "mask" in demos else None,
+                                demos["action"][idx])
 
 
 def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransformation,

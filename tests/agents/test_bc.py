@@ -2,8 +2,9 @@
 
 import jax
 import numpy as np
+import pytest
 
-from jaxbroncho.agents.bc import fit_heads
+from jaxbroncho.agents.bc import demo_arrays, fit_heads
 from jaxbroncho.agents.data import Demos, returns_to_go
 
 
@@ -31,7 +32,9 @@ def test_fit_heads_clones_the_actions_and_leaves_the_encoder(tiny_run, pretraine
     obs["action_mask"][0, 5] = False
     action[0] = 5  # a demonstrated action the mask rules out: left out
     demos = Demos(obs=obs, action=action, ret=np.full(m, 5.0, np.float32))
-    fitted, stats = fit_heads(run.agent, params, norm, demos, epochs=60, batch=8, lr=3e-3,
+    data = demo_arrays(run.agent, params, norm, demos)
+    assert data["dropped"] == 1 and data["action"].shape == (m - 1,)
+    fitted, stats = fit_heads(run.agent, params, data, epochs=60, batch=8, lr=3e-3,
                               c1=0.5, key=jax.random.PRNGKey(0), progress=False)
     assert stats["samples"] == m - 1 and stats["dropped"] == 1
     assert stats["ce_before"] > 2.0  # near uniform over the allowed actions
@@ -60,3 +63,13 @@ def test_demos_round_trip(tmp_path):
         np.testing.assert_array_equal(back.obs[k], obs[k])
     np.testing.assert_array_equal(back.action, demos.action)
     np.testing.assert_array_equal(back.ret, demos.ret)
+
+
+def test_no_demonstrations_is_a_clear_error(tiny_run, pretrained):
+    """No successful explorer episode leaves no demonstrations: an error that says
+    so (and what to do) before any encoder pass, not an empty fit."""
+    params, norm, _ = pretrained
+    empty = Demos(obs={"action_mask": np.zeros((0, 12), bool)}, action=np.zeros(0, np.int32),
+                  ret=np.zeros(0, np.float32))
+    with pytest.raises(ValueError, match="no demonstrations.*--bc-warm-start"):
+        demo_arrays(tiny_run.agent, params, norm, empty)
