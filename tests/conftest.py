@@ -58,6 +58,10 @@ GROUPS = {
     # (tests/agents/conftest.py: about 2 minutes, built once instead of twice).
     "tests/agents/test_train.py": "agents-run",
     "tests/agents/test_bc.py": "agents-run",
+    # The notebooks compile the analysis tests' sensitivity program: after them,
+    # on one worker, they load it from the persistent cache.
+    "tests/analysis/test_analysis.py": "analysis",
+    "tests/test_notebooks.py": "analysis",
     # The viewer's files share one jitted session and one viser server.
     "tests/viewer/test_session.py": "viewer-session",
     "tests/viewer/test_server.py": "viewer-session",
@@ -72,6 +76,7 @@ HEAVIEST_FIRST = [
     "viewer-session",
     "tests/agents/test_ppo_learns.py",
     "tests/render/test_render.py",
+    "analysis",
     "tests/agents/test_agent_networks.py",
 ]
 
