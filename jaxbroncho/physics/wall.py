@@ -229,6 +229,6 @@ def free_space_grid(dtype=jnp.float32) -> SDFGrid:
     caps = Capsules(a=np.zeros((1, 1, 3)), b=np.asarray([[[0.0, 0.0, -1e-3]]]),
                     ra=np.full((1, 1), 1e-3), rb=np.full((1, 1), 1e-3), k=np.full((1,), 1e-4))
     with jax.ensure_compile_time_eval():
-        grid = bake_capsules(caps, spacing=1e-3, band=2e-3)
+        grid = bake_capsules(caps, spacing=1e-3, band=2e-3, progress=False)  # a one-brick bake
         table = -np.ones(np.asarray(grid.table).shape, np.int32)
         return grid.replace(table=jnp.asarray(table), far=jnp.asarray(-1.0, dtype))
