@@ -84,10 +84,10 @@ def bc_loss(agent: Agent, params, batch: dict, c1: float):
     """(() loss, parts) of one minibatch: ``state`` (M, D), ``mask`` (M, 12) bool or
     absent, ``action`` (M,) int, ``ret`` (M,) float."""
     logits, value = heads_apply(agent, params, batch["state"])
-    ce = masked_cross_entropy(logits, batch.get("mask"), batch["action"])
+    logits = masked(logits, batch.get("mask"))
+    ce = masked_cross_entropy(logits, None, batch["action"])
     vloss = 0.5 * jnp.mean((value - batch["ret"]) ** 2)
-    acc = jnp.mean((jnp.argmax(masked(logits, batch.get("mask")), -1) == batch["action"])
-                   .astype(jnp.float32))
+    acc = jnp.mean((jnp.argmax(logits, -1) == batch["action"]).astype(jnp.float32))
     return ce + c1 * vloss, {"ce": ce, "value_loss": vloss, "accuracy": acc}
 
 

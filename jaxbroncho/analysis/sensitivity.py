@@ -112,14 +112,14 @@ def _concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
-def _check_shape(name: str, x, shape: tuple[int, ...]) -> None:
+def check_shape(name: str, x, shape: tuple[int, ...]) -> None:
     if np.shape(x) != shape:
         raise ValueError(f"{name} must have shape {shape}, got {np.shape(x)}")
 
 
 def check_moduli(name: str, moduli) -> None:
     """Raise ``ValueError`` unless ``moduli`` is (2,) and, if concrete, finite and positive (Pa)."""
-    _check_shape(name, moduli, (2,))
+    check_shape(name, moduli, (2,))
     if _concrete(moduli):
         m = np.asarray(moduli, np.float64)
         if not (np.all(np.isfinite(m)) and np.all(m > 0.0)):
@@ -133,12 +133,12 @@ def youngs_moduli(model: RobotModel, config: RobotConfig) -> jax.Array:
 
 def _check_robot(model: RobotModel, state: RobotState, entry, entry_dir, tip_force) -> None:
     n = model.n_elements
-    _check_shape("state.theta", state.theta, (n, 2))
-    _check_shape("state.nodes", state.nodes, (n + 1, 3))
-    _check_shape("entry", entry, (3,))
-    _check_shape("entry_dir", entry_dir, (3,))
+    check_shape("state.theta", state.theta, (n, 2))
+    check_shape("state.nodes", state.nodes, (n + 1, 3))
+    check_shape("entry", entry, (3,))
+    check_shape("entry_dir", entry_dir, (3,))
     if tip_force is not None:
-        _check_shape("tip_force", tip_force, (3,))
+        check_shape("tip_force", tip_force, (3,))
 
 
 def respond(model: RobotModel, config: RobotConfig, grid: SDFGrid | ContactField,

@@ -46,7 +46,7 @@ import optax
 from flax import struct
 
 from jaxbroncho.airways.sdf import SDFGrid
-from jaxbroncho.analysis.sensitivity import check_moduli
+from jaxbroncho.analysis.sensitivity import check_moduli, check_shape, respond
 from jaxbroncho.checks import check_number
 from jaxbroncho.physics import (
     Actuation,
@@ -55,7 +55,6 @@ from jaxbroncho.physics import (
     RobotModel,
     RobotState,
     init_state,
-    solve,
     with_youngs_moduli,
 )
 from jaxbroncho.physics.actuation import check_actuation
@@ -118,15 +117,13 @@ class SysIdResult:
 
 def _check_batch(model: RobotModel, entry, entry_dir, actuations, tip_forces) -> int:
     """Shape (always) and range (when concrete) checks; returns K."""
-    for name, x in (("entry", entry), ("entry_dir", entry_dir)):
-        if np.shape(x) != (3,):
-            raise ValueError(f"{name} must have shape (3,), got {np.shape(x)}")
+    check_shape("entry", entry, (3,))
+    check_shape("entry_dir", entry_dir, (3,))
     shape = np.shape(actuations)
     if len(shape) != 2 or shape[1] != 6 or shape[0] < 1:
         raise ValueError(f"actuations must have shape (K, 6) with K >= 1, got {shape}")
     k = shape[0]
-    if np.shape(tip_forces) != (k, 3):
-        raise ValueError(f"tip_forces must have shape ({k}, 3), got {np.shape(tip_forces)}")
+    check_shape("tip_forces", tip_forces, (k, 3))
     if not isinstance(actuations, jax.core.Tracer):
         for row in np.asarray(actuations, np.float64):
             check_actuation(model, Actuation.from_vector(row))
@@ -138,11 +135,8 @@ def _check_batch(model: RobotModel, entry, entry_dir, actuations, tip_forces) ->
 
 def _solve_all(model, config, grid, entry, entry_dir, moduli, actuations, tip_forces, starts):
     """(K,) ``RobotState``: each actuation under its tip load, warm started from ``starts``."""
-    solid = with_youngs_moduli(model, moduli[0], moduli[1], config)
-
-    def one(start, act, force):
-        cmd = start.replace(actuation=Actuation.from_vector(act))
-        return solve(solid, grid, cmd, entry, entry_dir, force)
+    def one(start, act, force):  # the solve that ``sensitivity`` differentiates
+        return respond(model, config, grid, start, entry, entry_dir, act, moduli, force)[1]
 
     return jax.vmap(one)(starts, actuations, tip_forces)
 
