@@ -5,12 +5,24 @@ to the actuation and the Young's moduli (forward mode through the implicit
 quasi-static solve). ``sysid``: identification of the two Young's moduli from
 observed backbone shapes under known tip loads (Adam on the log-moduli,
 gradients by implicit differentiation), with a check of identifiability.
+``localise``: the camera (tip) pose from one endoscope frame by minimising
+the image difference through the renderer (Levenberg-Marquardt or Adam,
+coarse to fine).
 
-Reads ``physics`` (and the airway's SDF types) only; knows nothing of
-rendering, the env or RL. Every function is for one robot (or one batch of
-K actuations of one robot), pure and jittable; units are SI.
+``sensitivity`` and ``sysid`` read ``physics`` (and the airway's SDF types)
+only, ``localise`` reads ``render`` only; nothing here knows the env or RL.
+Every function is for one robot or one camera (or one batch of K actuations
+of one robot), pure and jittable; units are SI.
 """
 
+from jaxbroncho.analysis.localise import (
+    LocaliseConfig,
+    LocaliseResult,
+    localise,
+    offset_pose,
+    pose_error,
+    rotation_from_vector,
+)
 from jaxbroncho.analysis.sensitivity import (
     Response,
     Sensitivity,
@@ -27,6 +39,8 @@ from jaxbroncho.analysis.sysid import (
 )
 
 __all__ = [
+    "LocaliseConfig",
+    "LocaliseResult",
     "Response",
     "Sensitivity",
     "SysIdConfig",
@@ -34,7 +48,11 @@ __all__ = [
     "check_moduli",
     "identifiability",
     "identify_moduli",
+    "localise",
+    "offset_pose",
+    "pose_error",
     "respond",
+    "rotation_from_vector",
     "sensitivity",
     "youngs_moduli",
 ]

@@ -108,7 +108,8 @@ class Sensitivity:
     state: RobotState
 
 
-def _concrete(*xs) -> bool:
+def is_concrete(*xs) -> bool:
+    """No leaf of ``xs`` is a tracer (values can be checked before tracing)."""
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
@@ -120,7 +121,7 @@ def check_shape(name: str, x, shape: tuple[int, ...]) -> None:
 def check_moduli(name: str, moduli) -> None:
     """Raise ``ValueError`` unless ``moduli`` is (2,) and, if concrete, finite and positive (Pa)."""
     check_shape(name, moduli, (2,))
-    if _concrete(moduli):
+    if is_concrete(moduli):
         m = np.asarray(moduli, np.float64)
         if not (np.all(np.isfinite(m)) and np.all(m > 0.0)):
             raise ValueError(f"{name} (E_sheath, E_endo) must be finite and > 0 Pa, got {m}")
