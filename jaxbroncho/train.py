@@ -82,6 +82,10 @@ def parse(argv=None):
     ap.add_argument("--w-stall", type=float, default=None,
                     help="cost of a step whose actuators stalled on the wall (default 0.3; "
                          "0 is the paper's reward)")
+    ap.add_argument("--mask-undo", action="store_true", default=None,
+                    help="the action mask also leaves out the inverse of the last action "
+                         "that moved the robot, so a greedy policy cannot loop on an action "
+                         "and its inverse (not the paper's; default off)")
     ap.add_argument("--w-distance", type=float, default=None,
                     help="weight of the paper's r_d = -|tip - g_k|, 1/m (default 0)")
     ap.add_argument("--recordings", nargs="+", default=None, metavar="NPZ",
@@ -146,6 +150,8 @@ def build_config(args):
         top["w_stall"] = args.w_stall
     if args.w_distance is not None:
         top["w_distance"] = args.w_distance
+    if args.mask_undo:
+        top["mask_undo"] = True
     if args.trials is not None:
         top["eval_trials"] = args.trials
     pre = {}

@@ -280,6 +280,8 @@ class TrainConfig:
       wall: they stall at 2 N, under the 3 N force exit, so the paper's force
       threshold never ends a push, and the greedy LL5 policy pushed into a
       wall until the action limit (docs/agents.md); 0 is the paper's form.
+    mask_undo: the env's ``mask_undo`` (the action mask leaves out the
+      inverse of the last moving action; not the paper's).
     reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
       jitter fields at their defaults) in training and evaluation.
     log_every: updates between logged scalars and checkpoints.
@@ -296,6 +298,7 @@ class TrainConfig:
     w_angle: float = 0.1
     w_progress: float = 100.0
     w_stall: float = 0.3
+    mask_undo: bool = False
     seed: int = 0
     log_every: int = 5
     encoder: EncoderConfig = EncoderConfig()
@@ -326,7 +329,8 @@ class TrainConfig:
         return dict(case=self.case, task=self.task, image_size=self.image_size,
                     n_backbone=self.n_backbone, max_actions=self.max_actions,
                     w_distance=self.w_distance, w_angle=self.w_angle,
-                    w_progress=self.w_progress, w_stall=self.w_stall)
+                    w_progress=self.w_progress, w_stall=self.w_stall,
+                    mask_undo=self.mask_undo)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -82,7 +82,8 @@ class EnvState:
         (it stalled against the wall, ``physics.solve``). From an unchanged
         state the quasi-static step would stall the same way again, so the
         ``action_mask`` leaves them out; the first action that moves the
-        robot clears the set. All False on reset.
+        robot clears the set (with ``EnvConfig.mask_undo``: leaves only its
+        inverse in it). All False on reset.
     """
 
     robot: physics.RobotState
@@ -330,8 +331,7 @@ class BronchoEnv(Env):
         # a no-op) joins the blocked set; one that moved the robot clears it.
         step_size = safe_norm(action_delta(model, action, robot.theta.dtype))
         moved = safe_norm(robot.actuation.vector - es.robot.actuation.vector)
-        blocked = jnp.where(moved < BLOCKED_FRACTION * step_size,
-                            es.blocked | (jnp.arange(NUM_ACTIONS) == action), False)
+        blocked = self.next_blocked(es.blocked, action, moved >= BLOCKED_FRACTION * step_size)
         steps = es.steps + 1
         numerical = robot.nonfinite
         timeout = (steps >= cfg.max_actions) & (reason == EXIT_NONE)
@@ -392,8 +392,9 @@ class BronchoEnv(Env):
         (``physics.action_moves``): False for one at its limit, which the step
         would clip to a no-op (the sheath bend at its 1.57 rad disc, the
         endoscope at its full extension), and for one found blocked against
-        the wall since the robot last moved (``EnvState.blocked``; if that
-        leaves none, the blocked ones count again). Under ``prior`` an action
+        the wall since the robot last moved (``EnvState.blocked``; with
+        ``mask_undo`` also the inverse of the last action that moved it; if
+        that leaves none, the blocked ones count again). Under ``prior`` an action
         is judged by the action it is mapped to. The observation's
         ``action_mask``; a policy may use it to leave spent actions out
         (``PPOConfig.mask_actions``).
@@ -404,6 +405,19 @@ class BronchoEnv(Env):
         if self.config.prior:
             moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
         return moves
+
+    def next_blocked(self, blocked: jax.Array, action: jax.Array, moved: jax.Array) -> jax.Array:
+        """(12,) bool: ``EnvState.blocked`` after a step of ``action`` (() int).
+
+        ``moved`` (() bool): the step moved the actuation by at least
+        ``BLOCKED_FRACTION`` of the action's step. An action that did not joins
+        the set; one that did clears it, or with ``mask_undo`` leaves only its
+        inverse (the same slot's other sign, index ^ 1) in it.
+        """
+        ids = jnp.arange(NUM_ACTIONS)
+        after_move = (ids == jnp.bitwise_xor(action.astype(jnp.int32), 1)) if \
+            self.config.mask_undo else jnp.zeros(NUM_ACTIONS, bool)
+        return jnp.where(moved, after_move, blocked | (ids == action))
 
     def apply_prior(self, es: EnvState, action: jax.Array) -> jax.Array:
         """Map an action of the disallowed tube to the same action of the allowed one."""

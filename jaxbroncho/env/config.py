@@ -77,6 +77,13 @@ class EnvConfig:
       prior: the paper's convenience prior: sheath actions only before
         generation 3, endoscope actions only from generation 3 on (an action of
         the other tube is mapped to the same action of the allowed one).
+      mask_undo: the observation's ``action_mask`` also leaves out the inverse
+        of the last action that moved the robot (a bend back by the same
+        step, a retraction after an insertion) until another action moves it,
+        as the scripted explorer never undoes its last bend: a deterministic
+        policy then cannot loop in the two-step cycle of an action and its
+        inverse (``BronchoEnv.action_mask``; off by default, the paper's agent
+        has all 12).
       stiffness_jitter: domain randomisation of both Young's moduli, a factor
         drawn uniformly in [1 - j, 1 + j] at every reset [-].
       insertion_jitter: the start's sheath insertion is the robot's
@@ -112,6 +119,7 @@ class EnvConfig:
     n_backbone: int = 16
     proprio_scale: float = 0.1
     prior: bool = False
+    mask_undo: bool = False
     stiffness_jitter: float = 0.0
     insertion_jitter: float = 3e-3
     bend_jitter: float = 0.05
@@ -153,6 +161,8 @@ class EnvConfig:
         _range("fov_deg", self.fov_deg, 20.0, 170.0)
         _range("n_backbone", self.n_backbone, 3, 256, integer=True)
         _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
+        if not isinstance(self.mask_undo, bool):
+            raise ValueError(f"EnvConfig.mask_undo must be a bool, got {self.mask_undo!r}")
         _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
         # 10 mm: the default robot's insertion_init (20 mm) less insertion_min.
         _range("insertion_jitter", self.insertion_jitter, 0.0, 1e-2)

@@ -273,6 +273,31 @@ def test_blocked_actions_leave_the_mask_until_the_robot_moves(env, jitted, first
     assert bool(back.obs["action_mask"][2])
 
 
+def test_mask_undo_leaves_the_inverse_of_the_last_moving_action_out(env, first_state):
+    """With ``mask_undo`` a moving action leaves only its inverse (index ^ 1: the
+    same slot's other sign) in the blocked set, so the observed mask offers
+    every action but that one; a stalled action joins the set as without it;
+    without ``mask_undo`` a moving action clears the set."""
+    import dataclasses
+
+    undo = env._shallow(config=dataclasses.replace(env.config, mask_undo=True))
+    none = np.zeros(12, bool)
+    yes, no = jnp.asarray(True), jnp.asarray(False)
+    for action, inverse in ((0, 1), (1, 0), (2, 3), (5, 4), (6, 7), (9, 8), (11, 10)):
+        got = np.asarray(undo.next_blocked(jnp.asarray(none), jnp.int32(action), yes))
+        assert np.flatnonzero(got).tolist() == [inverse]
+        assert not np.asarray(env.next_blocked(jnp.asarray(got), jnp.int32(action), yes)).any()
+    # A stall adds the action to what is there: the inverse of the last move stays.
+    after = undo.next_blocked(jnp.asarray(none).at[3].set(True), jnp.int32(8), no)
+    assert np.flatnonzero(np.asarray(after)).tolist() == [3, 8]
+    es = first_state.pipeline_state.replace(blocked=after)
+    model = env.robot_model(es.stiffness)
+    mask = np.asarray(undo.action_mask(model, es))
+    assert np.flatnonzero(~mask).tolist() == [3, 8]  # the start is inside every limit
+    with pytest.raises(ValueError, match="mask_undo must be a bool"):
+        EnvConfig(mask_undo=1)
+
+
 def test_prior_through_step(env, jitted, first_state, prior_env):
     """With prior=True, step moves the tube the prior allows: before generation 3 an
     endoscope bend moves the robot exactly as the sheath's same bend does without the
