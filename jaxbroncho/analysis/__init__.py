@@ -7,10 +7,12 @@ observed backbone shapes under known tip loads (Adam on the log-moduli,
 gradients by implicit differentiation), with a check of identifiability.
 ``localise``: the camera (tip) pose from one endoscope frame by minimising
 the image difference through the renderer (Levenberg-Marquardt or Adam,
-coarse to fine).
+coarse to fine). ``planner``: continuous actuations to an env task's target
+by gradient descent through the solves, open-loop or in a receding horizon.
 
 ``sensitivity`` and ``sysid`` read ``physics`` (and the airway's SDF types)
-only, ``localise`` reads ``render`` only; nothing here knows the env or RL.
+only, ``localise`` reads ``render`` only, ``planner`` the env's fixed data
+and exit rules (never its step); nothing here knows RL.
 Every function is for one robot or one camera (or one batch of K actuations
 of one robot), pure and jittable; units are SI.
 """
@@ -22,6 +24,12 @@ from jaxbroncho.analysis.localise import (
     offset_pose,
     pose_error,
     rotation_from_vector,
+)
+from jaxbroncho.analysis.planner import (
+    PlannerConfig,
+    PlanResult,
+    open_loop,
+    receding_horizon,
 )
 from jaxbroncho.analysis.sensitivity import (
     Response,
@@ -41,6 +49,8 @@ from jaxbroncho.analysis.sysid import (
 __all__ = [
     "LocaliseConfig",
     "LocaliseResult",
+    "PlanResult",
+    "PlannerConfig",
     "Response",
     "Sensitivity",
     "SysIdConfig",
@@ -50,7 +60,9 @@ __all__ = [
     "identify_moduli",
     "localise",
     "offset_pose",
+    "open_loop",
     "pose_error",
+    "receding_horizon",
     "respond",
     "rotation_from_vector",
     "sensitivity",

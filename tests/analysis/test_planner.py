@@ -1,0 +1,89 @@
+"""Tests of the gradient-based planner (``analysis.planner``).
+
+On the tests' small airway (generations 0-4) with the coarse robot of
+tests/env (10 + 4 elements): the plan cost's gradient in the increments
+against central finite differences, and the receding horizon reaching a
+generation-3 target from two jittered resets by the env's own success rule.
+Compilation dominates: the cost and its gradient, and one vmapped episode.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbroncho import physics
+from jaxbroncho.analysis import PlannerConfig, receding_horizon
+from jaxbroncho.analysis.planner import _cost, step_sizes
+from jaxbroncho.env import BronchoEnv, EnvConfig
+from jaxbroncho.env.config import EXIT_SUCCESS
+from jaxbroncho.render import CameraConfig
+
+SETTINGS = PlannerConfig(horizon=3, iterations=8, max_steps=60)
+
+
+@pytest.fixture(scope="module")
+def env(small_airway):
+    cfg = EnvConfig(task="LUL:3", image_size=16, n_backbone=8, max_actions=60)
+    return BronchoEnv(cfg, airway=small_airway, robot=physics.RobotConfig(n_sheath=10, n_endo=4),
+                      camera=CameraConfig(width=16, height=16), progress=False)
+
+
+@pytest.fixture(scope="module")
+def starts(env):
+    """Two jittered reset states, batched."""
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 2))
+
+
+def test_plan_cost_gradient_matches_finite_differences(env, starts):
+    es = jax.tree.map(lambda x: x[0], starts).pipeline_state
+    model = env.robot_model(es.stiffness)
+    sizes = step_sizes(env, SETTINGS)
+
+    def cost(z):
+        return _cost(env, model, es.task, es.robot, es.k, z, sizes, SETTINGS)
+
+    z = jnp.asarray(np.random.default_rng(0).normal(scale=0.3, size=(2, 6)), jnp.float32)
+    value_and_grad = jax.jit(jax.value_and_grad(cost))  # one program for both
+
+    def f(x):
+        return value_and_grad(x)[0]
+
+    grad = np.asarray(value_and_grad(z)[1])
+    h = 0.05
+    fd = np.zeros_like(grad)
+    for i in range(2):
+        for j in range(6):
+            e = jnp.zeros((2, 6)).at[i, j].set(h)
+            fd[i, j] = (f(z + e) - f(z - e)) / (2 * h)
+    assert np.abs(grad).max() > 0.1  # increments move the tip along and off the path
+    np.testing.assert_allclose(grad, fd, atol=0.02 * np.abs(grad).max())
+    # Inserting gains path: the insertion's gradient is negative once the tip is aligned.
+    assert float(grad[0, 0]) < 0.0 or float(grad[0, 3]) < 0.0
+
+
+def test_receding_horizon_reaches_a_generation_3_target(env, starts):
+    res = jax.jit(jax.vmap(lambda s: receding_horizon(env, s, SETTINGS)))(starts)
+    res = jax.tree.map(np.asarray, res)
+    assert res.success.all(), (res.reason, res.generation, res.steps)
+    assert (res.reason == EXIT_SUCCESS).all() and (res.generation == 3).all()
+    target = np.asarray(env.tasks.target[0])
+    for i in range(2):
+        last = res.tips[i, res.steps[i]]
+        assert np.linalg.norm(last - target) < env.config.success_radius
+        # Frozen after the exit.
+        np.testing.assert_array_equal(res.tips[i, -1], last)
+    # Increments of at most one action's step per actuator: 3 mm of insertion
+    # and extension each, so the tip moves at most a few mm a step.
+    assert np.linalg.norm(np.diff(res.tips, axis=1), axis=-1).max() < 0.02
+    assert (res.tl > 0.5).all() and (res.tl < 2.0).all()
+    assert (res.f_max < env.config.force_exit).all() and (res.f_mean <= res.f_max).all()
+
+
+def test_bad_settings_are_refused(env, starts):
+    with pytest.raises(ValueError, match="horizon"):
+        PlannerConfig(horizon=0)
+    with pytest.raises(ValueError, match="lateral_scale"):
+        PlannerConfig(lateral_scale=0.0)
+    with pytest.raises(TypeError, match="BronchoEnv"):
+        receding_horizon(object(), starts)
