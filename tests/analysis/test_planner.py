@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxbroncho import physics
-from jaxbroncho.analysis import PlannerConfig, receding_horizon
+from jaxbroncho.analysis import PlannerConfig, open_loop, receding_horizon
 from jaxbroncho.analysis.planner import _cost, step_sizes
 from jaxbroncho.env import BronchoEnv, EnvConfig
 from jaxbroncho.env.config import EXIT_SUCCESS
@@ -78,6 +78,17 @@ def test_receding_horizon_reaches_a_generation_3_target(env, starts):
     assert np.linalg.norm(np.diff(res.tips, axis=1), axis=-1).max() < 0.02
     assert (res.tl > 0.5).all() and (res.tl < 2.0).all()
     assert (res.f_max < env.config.force_exit).all() and (res.f_mean <= res.f_max).all()
+
+
+def test_open_loop_plan_lowers_its_cost_and_goes_down_the_trachea(env, starts):
+    settings = PlannerConfig(iterations=6, max_steps=8)
+    first = jax.tree.map(lambda x: x[0], starts)
+    res = jax.tree.map(np.asarray, jax.jit(lambda s: open_loop(env, s, settings))(first))
+    assert res.cost.shape == (8,) and res.cost[5] < res.cost[0]  # 6 Adam steps, then padded
+    np.testing.assert_array_equal(res.cost[6:], res.cost[5])
+    assert res.steps == 8 and not res.success
+    inward = np.asarray(env.tasks.entry_dir[0])  # the tip went in, not out
+    assert float(np.dot(res.tips[-1] - res.tips[0], inward)) > 5e-3
 
 
 def test_bad_settings_are_refused(env, starts):
