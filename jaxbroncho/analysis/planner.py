@@ -151,19 +151,6 @@ class PlanResult:
     cost: jax.Array
 
 
-@struct.dataclass
-class _Episode:
-    """The carry of an executed episode."""
-
-    robot: physics.RobotState
-    k: jax.Array
-    steps: jax.Array
-    travel: jax.Array
-    force_max: jax.Array
-    force_sum: jax.Array
-    reason: jax.Array
-
-
 def step_sizes(env: BronchoEnv, settings: PlannerConfig) -> jax.Array:
     """(6,) float: D, the largest increment per actuator and step (m, rad)."""
     m = env.model
@@ -236,8 +223,11 @@ def plan(env: BronchoEnv, model: physics.RobotModel, task: jax.Array, robot: phy
     return z, costs
 
 
-def _execute(env, model, task, ep: _Episode, delta) -> _Episode:
-    """One executed step (frozen once ``ep.reason`` is set), with the env's exits."""
+def _execute(env, model, task, ep: EnvState, delta) -> EnvState:
+    """One executed step (frozen once ``ep.reason`` is set), with the env's exits.
+    Of the env state only the robot, the path branch and the episode counters
+    (steps, travel, force statistics, exit) are kept up to date; the frames
+    stay the reset's."""
     t = env.tasks
     tip_before = physics.tip_pose(model, ep.robot)[0]
     robot, k, tip, dist, force, _ = _advance(env, model, task, ep.robot, ep.k, delta)
@@ -249,22 +239,19 @@ def _execute(env, model, task, ep: _Episode, delta) -> _Episode:
     reason = jnp.where(robot.nonfinite, EXIT_TIME, reason)  # no policy's fault: ends the trial
     reason = jnp.where((steps >= env.config.max_actions) & (reason == EXIT_NONE), EXIT_TIME,
                        reason)
-    new = _Episode(robot=robot, k=k, steps=steps, travel=ep.travel + safe_norm(tip - tip_before),
-                   force_max=jnp.maximum(ep.force_max, force), force_sum=ep.force_sum + force,
-                   reason=reason)
+    new = ep.replace(robot=robot, k=k, steps=steps, travel=ep.travel + safe_norm(tip - tip_before),
+                     force_max=jnp.maximum(ep.force_max, force), force_sum=ep.force_sum + force,
+                     reason=reason)
     running = ep.reason == EXIT_NONE
     return jax.tree.map(lambda a, b: jnp.where(running, a, b), new, ep)
 
 
-def _start(env, state) -> tuple[physics.RobotModel, jax.Array, _Episode]:
-    es: EnvState = state.pipeline_state
-    zero = jnp.zeros((), jnp.float32)
-    ep = _Episode(robot=es.robot, k=es.k, steps=jnp.zeros((), jnp.int32), travel=zero,
-                  force_max=zero, force_sum=zero, reason=jnp.asarray(EXIT_NONE, jnp.int32))
-    return env.robot_model(es.stiffness), es.task, ep
+def _start(env, state) -> tuple[physics.RobotModel, jax.Array, EnvState]:
+    es: EnvState = state.pipeline_state  # a reset's: counters at zero, no exit
+    return env.robot_model(es.stiffness), es.task, es
 
 
-def _result(env, model, task, ep: _Episode, tips, cost, max_steps) -> PlanResult:
+def _result(env, model, task, ep: EnvState, tips, cost, max_steps) -> PlanResult:
     reason = jnp.where(ep.reason == EXIT_NONE, EXIT_TIME, ep.reason)
     n = jnp.maximum(ep.steps, 1).astype(jnp.float32)
     return PlanResult(success=reason == EXIT_SUCCESS, reason=reason.astype(jnp.int32),
