@@ -64,8 +64,14 @@ from flax import struct
 from jaxbroncho import physics
 from jaxbroncho.checks import check_number
 from jaxbroncho.env.bronchoscopy import BronchoEnv, EnvState
-from jaxbroncho.env.config import EXIT_NONE, EXIT_SUCCESS, EXIT_TIME
-from jaxbroncho.env.reward import locate, remaining_path, reward_and_exit, safe_norm
+from jaxbroncho.env.config import EXIT_NONE, EXIT_NUMERICAL, EXIT_SUCCESS, EXIT_TIME
+from jaxbroncho.env.reward import (
+    angle_between,
+    locate,
+    remaining_path,
+    reward_and_exit,
+    safe_norm,
+)
 from jaxbroncho.physics.actuation import clip_actuation
 
 
@@ -126,7 +132,8 @@ class PlanResult:
 
     Attributes:
       success: () bool: the env's success exit.
-      reason: () int32: the exit (``env.reward`` EXIT_*; EXIT_TIME at the limit).
+      reason: () int32: the exit (``env.config`` EXIT_*; EXIT_TIME at the limit,
+        EXIT_NUMERICAL where a solve went non-finite, as in the env).
       steps: () int32: executed steps until the exit.
       tl: () float: tip path length over the reference path's length (the
         env's ``episode/tl``).
@@ -180,9 +187,7 @@ def _cost(env, model, task, robot, k, z, sizes, settings):
                                                    sizes * jnp.tanh(zh))
         rem = remaining_path(tip, lines, num, k)
         r = settings.lateral_scale
-        robot_dir = robot.nodes[-1] - robot.nodes[-3]
-        branch_dir = t.ends[task, k] - t.starts[task, k]
-        cos = jnp.sum(robot_dir * branch_dir) / (safe_norm(robot_dir) * safe_norm(branch_dir))
+        cos = jnp.cos(angle_between(*env.directions(robot, task, k)))
         unreached = (cmd - robot.actuation.vector) / sizes
         c = (rem / r + settings.w_lateral * (dist / r) ** 2
              + settings.w_force * jnp.maximum(force - settings.force_soft, 0.0) ** 2
@@ -231,12 +236,11 @@ def _execute(env, model, task, ep: EnvState, delta) -> EnvState:
     t = env.tasks
     tip_before = physics.tip_pose(model, ep.robot)[0]
     robot, k, tip, dist, force, _ = _advance(env, model, task, ep.robot, ep.k, delta)
-    robot_dir = robot.nodes[-1] - robot.nodes[-3]
-    branch_dir = t.ends[task, k] - t.starts[task, k]
+    robot_dir, branch_dir = env.directions(robot, task, k)
     _, reason, _ = reward_and_exit(env.config, tip, robot_dir, branch_dir, t.ends[task, k],
                                    t.target[task], force, dist, jnp.zeros((), tip.dtype))
     steps = ep.steps + 1
-    reason = jnp.where(robot.nonfinite, EXIT_TIME, reason)  # no policy's fault: ends the trial
+    reason = jnp.where(robot.nonfinite, EXIT_NUMERICAL, reason)  # as the env: ends the trial
     reason = jnp.where((steps >= env.config.max_actions) & (reason == EXIT_NONE), EXIT_TIME,
                        reason)
     new = ep.replace(robot=robot, k=k, steps=steps, travel=ep.travel + safe_norm(tip - tip_before),
@@ -251,7 +255,7 @@ def _start(env, state) -> tuple[physics.RobotModel, jax.Array, EnvState]:
     return env.robot_model(es.stiffness), es.task, es
 
 
-def _result(env, model, task, ep: EnvState, tips, cost, max_steps) -> PlanResult:
+def _result(env, task, ep: EnvState, tips, cost) -> PlanResult:
     reason = jnp.where(ep.reason == EXIT_NONE, EXIT_TIME, ep.reason)
     n = jnp.maximum(ep.steps, 1).astype(jnp.float32)
     return PlanResult(success=reason == EXIT_SUCCESS, reason=reason.astype(jnp.int32),
@@ -289,8 +293,7 @@ def receding_horizon(env: BronchoEnv, state, settings: PlannerConfig = PlannerCo
     tip0 = physics.tip_pose(model, ep.robot)[0]
     (ep, _), (tips, cost) = jax.lax.scan(one, (ep, jnp.zeros((h, 6), jnp.float32)), None,
                                          length=settings.max_steps)
-    return _result(env, model, task, ep, jnp.concatenate([tip0[None], tips]), cost,
-                   settings.max_steps)
+    return _result(env, task, ep, jnp.concatenate([tip0[None], tips]), cost)
 
 
 def open_loop(env: BronchoEnv, state, settings: PlannerConfig = PlannerConfig()) -> PlanResult:
@@ -311,4 +314,4 @@ def open_loop(env: BronchoEnv, state, settings: PlannerConfig = PlannerConfig())
     tip0 = physics.tip_pose(model, ep.robot)[0]
     ep, tips = jax.lax.scan(one, ep, z)
     cost = jnp.concatenate([costs, jnp.full((max(t - costs.shape[0], 0),), costs[-1])])[:t]
-    return _result(env, model, task, ep, jnp.concatenate([tip0[None], tips]), cost, t)
+    return _result(env, task, ep, jnp.concatenate([tip0[None], tips]), cost)

@@ -316,8 +316,7 @@ class BronchoEnv(Env):
         t = self.tasks
         lines, num = t.lines[es.task], t.num[es.task]
         k, path_dist = locate(tip, lines, num, es.k)
-        robot_dir = robot.nodes[-1] - robot.nodes[-3]
-        branch_dir = t.ends[es.task, k] - t.starts[es.task, k]
+        robot_dir, branch_dir = self.directions(robot, es.task, k)
         f_now = physics.contact_force_max(robot)
         progress = remaining_path(tip_before, lines, num, es.k) - remaining_path(tip, lines, num, k)
         reward, reason, terms = reward_and_exit(
@@ -405,6 +404,13 @@ class BronchoEnv(Env):
         if self.config.prior:
             moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
         return moves
+
+    def directions(self, robot: physics.RobotState, task: jax.Array, k: jax.Array):
+        """(robot_dir (3,), branch_dir (3,)), m, unnormalised: the tip's direction
+        (its last two elements' chord) and that of the task's path branch k, whose
+        angle the reward's r_a and the angle exit measure."""
+        t = self.tasks
+        return robot.nodes[-1] - robot.nodes[-3], t.ends[task, k] - t.starts[task, k]
 
     def next_blocked(self, blocked: jax.Array, action: jax.Array, moved: jax.Array) -> jax.Array:
         """(12,) bool: ``EnvState.blocked`` after a step of ``action`` (() int).
