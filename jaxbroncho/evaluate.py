@@ -66,6 +66,10 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=80, help="trials per seed")
     ap.add_argument("--seeds", type=int, default=1, help="reset seeds (SR mean +- std)")
     ap.add_argument("--seed", type=int, default=1000, help="the first reset seed")
+    ap.add_argument("--mask-revisit", type=int, default=None, metavar="H",
+                    help="--method agent: evaluate with the env's mask_revisit set to H (the "
+                         "mask leaves out actions that return to one of the last H actuations; "
+                         "the policy's logits are unchanged, only masked; default: the run's)")
     ap.add_argument("--greedy-only", action="store_true", help="skip the sampled policy")
     ap.add_argument("--out", default=None, help="video of greedy trial 0 (.gif or .mp4)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
@@ -169,6 +173,8 @@ def run_agent(args) -> dict:
         cfg, step = ckpt.saved_config(args.run)
         cfg = cfg.replace(task=args.task or cfg.task, case=args.case or cfg.case,
                           eval_trials=args.trials)
+        if args.mask_revisit is not None:
+            cfg = cfg.replace(mask_revisit=args.mask_revisit)
         from jaxbroncho.env import EnvConfig
 
         EnvConfig(**cfg.env_settings())
@@ -193,7 +199,7 @@ def run_agent(args) -> dict:
     sums, mets, trace = over_seeds(True)
     greedy = pooled(sums, mets)
     out = {"method": "agent", "run": str(args.run), "step": step, "env_steps": env_steps,
-           "case": cfg.case, "task": cfg.task, **greedy,
+           "case": cfg.case, "task": cfg.task, "mask_revisit": cfg.mask_revisit, **greedy,
            "eval_success_rate": greedy["sr"] / 100.0, "f_mean": greedy["f_avg"]}
     if not args.greedy_only:
         sampled = pooled(*over_seeds(False)[:2])

@@ -84,6 +84,9 @@ class EnvState:
         ``action_mask`` leaves them out; the first action that moves the
         robot clears the set (with ``EnvConfig.mask_undo``: leaves only its
         inverse in it). All False on reset.
+      visited: (H, 6) float: the last H actuation vectors (``Actuation.vector``)
+        the robot moved to, newest last, the current one included; H =
+        ``EnvConfig.mask_revisit`` (0: empty). The reset's actuation fills it.
     """
 
     robot: physics.RobotState
@@ -100,6 +103,7 @@ class EnvState:
     brightness: jax.Array
     restarted: jax.Array
     blocked: jax.Array
+    visited: jax.Array
 
 
 class BronchoEnv(Env):
@@ -244,6 +248,7 @@ class BronchoEnv(Env):
             brightness=brightness,
             restarted=jnp.zeros((), bool),
             blocked=jnp.zeros(NUM_ACTIONS, bool),
+            visited=jnp.tile(robot.actuation.vector, (self.config.mask_revisit, 1)),
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -330,7 +335,9 @@ class BronchoEnv(Env):
         # a no-op) joins the blocked set; one that moved the robot clears it.
         step_size = safe_norm(action_delta(model, action, robot.theta.dtype))
         moved = safe_norm(robot.actuation.vector - es.robot.actuation.vector)
-        blocked = self.next_blocked(es.blocked, action, moved >= BLOCKED_FRACTION * step_size)
+        has_moved = moved >= BLOCKED_FRACTION * step_size
+        blocked = self.next_blocked(es.blocked, action, has_moved)
+        visited = self.next_visited(es.visited, robot.actuation.vector, has_moved)
         steps = es.steps + 1
         numerical = robot.nonfinite
         timeout = (steps >= cfg.max_actions) & (reason == EXIT_NONE)
@@ -353,6 +360,7 @@ class BronchoEnv(Env):
             last_action=action.astype(jnp.int32),
             brightness=brightness,
             blocked=blocked,
+            visited=visited,
         )
         info = dict(state.info)
         info.update(truncation=truncation, action_clipped=clipped.astype(jnp.float32), terms=terms)
@@ -393,14 +401,17 @@ class BronchoEnv(Env):
         endoscope at its full extension), and for one found blocked against
         the wall since the robot last moved (``EnvState.blocked``; with
         ``mask_undo`` also the inverse of the last action that moved it; if
-        that leaves none, the blocked ones count again). Under ``prior`` an action
+        that leaves none, the blocked ones count again), and with
+        ``mask_revisit`` for one that would return to a recently visited
+        actuation (``revisits``; dropped first if that leaves none). Under ``prior`` an action
         is judged by the action it is mapped to. The observation's
         ``action_mask``; a policy may use it to leave spent actions out
         (``PPOConfig.mask_actions``).
         """
         moves = physics.action_moves(model, es.robot.actuation, BLOCKED_FRACTION)
         free = moves & ~es.blocked
-        moves = jnp.where(jnp.any(free), free, moves)
+        fresh = free & ~self.revisits(model, es)
+        moves = jnp.where(jnp.any(fresh), fresh, jnp.where(jnp.any(free), free, moves))
         if self.config.prior:
             moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
         return moves
@@ -411,6 +422,22 @@ class BronchoEnv(Env):
         angle the reward's r_a and the angle exit measure."""
         t = self.tasks
         return robot.nodes[-1] - robot.nodes[-3], t.ends[task, k] - t.starts[task, k]
+
+    def revisits(self, model: physics.RobotModel, es: EnvState) -> jax.Array:
+        """(12,) bool: the actions whose commanded actuation (``physics.action_targets``)
+        is within half a step (``physics.step_units``) in every slot of one in
+        ``EnvState.visited`` (all False when ``mask_revisit`` is 0)."""
+        targets = physics.action_targets(model, es.robot.actuation)  # (12, 6)
+        unit = physics.step_units(model, targets.dtype)
+        gap = jnp.max(jnp.abs(targets[:, None, :] - es.visited[None]) / unit, axis=-1)  # (12, H)
+        return jnp.any(gap < 0.5, axis=-1)
+
+    def next_visited(self, visited: jax.Array, actuation: jax.Array, moved: jax.Array):
+        """(H, 6): ``EnvState.visited`` after a step that reached ``actuation`` (6,);
+        unchanged unless it ``moved`` (() bool, as in ``next_blocked``)."""
+        if not self.config.mask_revisit:
+            return visited
+        return jnp.where(moved, jnp.concatenate([visited[1:], actuation[None]]), visited)
 
     def next_blocked(self, blocked: jax.Array, action: jax.Array, moved: jax.Array) -> jax.Array:
         """(12,) bool: ``EnvState.blocked`` after a step of ``action`` (() int).

@@ -84,6 +84,13 @@ class EnvConfig:
         policy then cannot loop in the two-step cycle of an action and its
         inverse (``BronchoEnv.action_mask``; off by default, the paper's agent
         has all 12).
+      mask_revisit: H, the actuations remembered (0 = off): the
+        ``action_mask`` also leaves out an action whose commanded actuation
+        (``physics.action_targets``) is within half a step, in every slot, of
+        one of the last H actuations the robot moved to (``EnvState.visited``,
+        the current one included), so that a deterministic policy cannot
+        loop in a cycle of up to H + 1 moves; if that leaves none, the rule
+        is dropped (``BronchoEnv.action_mask``). Off by default.
       stiffness_jitter: domain randomisation of both Young's moduli, a factor
         drawn uniformly in [1 - j, 1 + j] at every reset [-].
       insertion_jitter: the start's sheath insertion is the robot's
@@ -120,6 +127,7 @@ class EnvConfig:
     proprio_scale: float = 0.1
     prior: bool = False
     mask_undo: bool = False
+    mask_revisit: int = 0
     stiffness_jitter: float = 0.0
     insertion_jitter: float = 3e-3
     bend_jitter: float = 0.05
@@ -163,6 +171,7 @@ class EnvConfig:
         _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
         if not isinstance(self.mask_undo, bool):
             raise ValueError(f"EnvConfig.mask_undo must be a bool, got {self.mask_undo!r}")
+        _range("mask_revisit", self.mask_revisit, 0, 64, integer=True)
         _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
         # 10 mm: the default robot's insertion_init (20 mm) less insertion_min.
         _range("insertion_jitter", self.insertion_jitter, 0.0, 1e-2)

@@ -5,7 +5,13 @@ Pipeline of one step (``step``): ``apply_action`` -> ``solve``. Everything is
 pure, for one robot, differentiable (implicitly through the equilibrium).
 """
 
-from jaxbroncho.physics.actuation import Actuation, action_moves, check_action
+from jaxbroncho.physics.actuation import (
+    Actuation,
+    action_moves,
+    action_targets,
+    check_action,
+    step_units,
+)
 from jaxbroncho.physics.config import (
     ACTION_NAMES,
     NUM_ACTIONS,
@@ -33,6 +39,7 @@ __all__ = [
     "NUM_ACTIONS",
     "Actuation",
     "action_moves",
+    "action_targets",
     "ContactField",
     "RobotConfig",
     "RobotModel",
@@ -48,6 +55,7 @@ __all__ = [
     "init_state",
     "make_model",
     "solve",
+    "step_units",
     "step",
     "tip_pose",
     "with_youngs_moduli",

@@ -82,6 +82,23 @@ def action_delta(model: RobotModel, action: jax.Array, dtype=jnp.float32) -> jax
     return jnp.zeros(6, dtype).at[slot].set(sign * size)
 
 
+def action_targets(model: RobotModel, act: Actuation) -> jax.Array:
+    """(12, 6): the actuation vector (``Actuation.vector`` units) each action
+    commands from ``act``, clipped to the limits (``clip_actuation``); what the
+    step reaches unless the robot stalls against the wall."""
+    v = act.vector
+    deltas = jax.vmap(lambda a: action_delta(model, a, v.dtype))(jnp.arange(NUM_ACTIONS))
+    return jax.vmap(lambda d: clip_actuation(model, Actuation.from_vector(v + d))[0].vector)(
+        deltas)
+
+
+def step_units(model: RobotModel, dtype=jnp.float32) -> jax.Array:
+    """(6,) one action's step per actuation slot (m for the two translations,
+    rad for the four bends): the unit in which two actuations are compared."""
+    t, b = model.step_translation, model.step_bend
+    return jnp.asarray([t, b, b, t, b, b], dtype)
+
+
 def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25) -> jax.Array:
     """(12,) bool: which actions still move the actuation from ``act``.
 
@@ -94,8 +111,7 @@ def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25) 
     """
     v = act.vector
     deltas = jax.vmap(lambda a: action_delta(model, a, v.dtype))(jnp.arange(NUM_ACTIONS))
-    moved = jax.vmap(lambda d: clip_actuation(model, Actuation.from_vector(v + d))[0].vector - v)(
-        deltas)
+    moved = action_targets(model, act) - v
     step = jnp.sqrt(jnp.sum(deltas**2, -1))
     return jnp.sqrt(jnp.sum(moved**2, -1)) >= min_fraction * step
 

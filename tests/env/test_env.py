@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
+from jaxbroncho import physics
 from jaxbroncho.airways import build_airway
 from jaxbroncho.env import EnvConfig
 from jaxbroncho.env.bronchoscopy import BronchoEnv
@@ -296,6 +297,41 @@ def test_mask_undo_leaves_the_inverse_of_the_last_moving_action_out(env, first_s
     assert np.flatnonzero(~mask).tolist() == [3, 8]  # the start is inside every limit
     with pytest.raises(ValueError, match="mask_undo must be a bool"):
         EnvConfig(mask_undo=1)
+
+
+def test_mask_revisit_leaves_out_the_actions_that_return_to_a_visited_actuation(env, first_state):
+    """With ``mask_revisit`` an action is left out when its commanded actuation
+    is within half a step in every slot of a remembered one: here the sheath's
+    retraction (one insertion step back), its bend +x (one step on), and the
+    endoscope's bend +x (0.4 step off in another slot); 0.6 step off is not a
+    revisit. When every action would revisit, the rule is dropped. The memory
+    rolls only on a step that moved."""
+    import dataclasses
+
+    es = first_state.pipeline_state
+    assert es.visited.shape == (0, 6)  # off by default: nothing remembered
+    model = env.robot_model(es.stiffness)
+    v = es.robot.actuation.vector
+    u = physics.step_units(model)
+    e = jnp.eye(6)
+    visited = jnp.stack([v - u * e[0], v + u * e[1], v + u * (e[4] + 0.4 * e[5]),
+                         v + u * (e[3] + 0.6 * e[5])])
+    rev = env._shallow(config=dataclasses.replace(env.config, mask_revisit=4))
+    es4 = es.replace(visited=visited)
+    assert np.flatnonzero(np.asarray(rev.revisits(model, es4))).tolist() == [1, 2, 8]
+    assert np.flatnonzero(~np.asarray(rev.action_mask(model, es4))).tolist() == [1, 2, 8]
+    assert not np.asarray(env.revisits(model, es)).any()
+    # Every target remembered: the rule is dropped, the mask is the plain one.
+    everything = rev._shallow(config=dataclasses.replace(env.config, mask_revisit=12))
+    es12 = es.replace(visited=physics.action_targets(model, es.robot.actuation))
+    assert np.asarray(everything.revisits(model, es12)).all()
+    np.testing.assert_array_equal(everything.action_mask(model, es12), env.action_mask(model, es))
+    w = v + u * e[0]
+    rolled = np.asarray(rev.next_visited(visited, w, jnp.asarray(True)))
+    np.testing.assert_array_equal(rolled, np.concatenate([visited[1:], w[None]]))
+    np.testing.assert_array_equal(rev.next_visited(visited, w, jnp.asarray(False)), visited)
+    with pytest.raises(ValueError, match="mask_revisit"):
+        EnvConfig(mask_revisit=-1)
 
 
 def test_prior_through_step(env, jitted, first_state, prior_env):
