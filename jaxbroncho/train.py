@@ -34,12 +34,13 @@ def parse(argv=None):
     ap.add_argument("--resume", action="store_true",
                     help="continue the PPO run checkpointed under --logdir exactly")
     ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--steps", type=int, default=None, help="PPO budget in env steps")
-    ap.add_argument("--envs", type=int, default=None, help="parallel PPO environments")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="PPO budget in env steps (small: 400,000)")
+    ap.add_argument("--envs", type=int, default=None, help="parallel PPO environments (small: 64)")
     ap.add_argument("--lr", type=float, default=None,
                     help="the actor's and critic's Adam learning rate (default 3e-4)")
     ap.add_argument("--entropy", type=float, default=None,
-                    help="PPO's entropy bonus c2 (default 0.01)")
+                    help="PPO's entropy bonus c2 (small: 0.001; the paper preset 0.01)")
     ap.add_argument("--fusion", choices=FUSIONS, default=None)
     ap.add_argument("--modality", choices=MODALITIES, default=None,
                     help="both, vision (w/o P) or proprio (w/o V)")
@@ -68,24 +69,30 @@ def parse(argv=None):
                          "--max-actions; evaluation keeps --max-actions)")
     ap.add_argument("--bc-warm-start", type=int, default=None, metavar="N",
                     help="before PPO, clone the actions of the successful ones of N scripted "
-                         "explorer episodes into the actor (not the paper's; reported apart; "
-                         "default 0 = off)")
+                         "explorer episodes into the actor (not the paper's; the small preset: "
+                         "64; 0 = off, the paper's)")
     ap.add_argument("--bc-epochs", type=int, default=None,
                     help="passes of the warm start over the demonstrations (default 200)")
     ap.add_argument("--bc-weight", type=float, default=None,
                     help="keep imitating during PPO: the demonstrations' cross-entropy, at "
                          "this weight times 0.99 per update, joins the PPO loss (DAPG; "
-                         "needs --bc-warm-start and a frozen encoder; default 0 = off)")
+                         "needs --bc-warm-start and a frozen encoder; small: 1.0, 0 with "
+                         "--bc-warm-start 0; 0 = off)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
     ap.add_argument("--w-stall", type=float, default=None,
-                    help="cost of a step whose actuators stalled on the wall (default 0.3; "
-                         "0 is the paper's reward)")
-    ap.add_argument("--mask-undo", action="store_true", default=None,
+                    help="cost of a step whose actuators stalled on the wall (small: 0.05, "
+                         "otherwise 0.3; 0 is the paper's reward)")
+    ap.add_argument("--mask-undo", action=argparse.BooleanOptionalAction, default=None,
                     help="the action mask also leaves out the inverse of the last action "
                          "that moved the robot, so a greedy policy cannot loop on an action "
-                         "and its inverse (not the paper's; default off)")
+                         "and its inverse (not the paper's; on in the small preset)")
+    ap.add_argument("--mask-revisit", type=int, default=None, metavar="H",
+                    help="the action mask also leaves out the actions that would return the "
+                         "robot to one of its last H actuations, so a greedy policy cannot "
+                         "loop in a cycle of up to H + 1 moves (not the paper's; small: 16, "
+                         "otherwise 0 = off)")
     ap.add_argument("--w-distance", type=float, default=None,
                     help="weight of the paper's r_d = -|tip - g_k|, 1/m (default 0)")
     ap.add_argument("--recordings", nargs="+", default=None, metavar="NPZ",
@@ -140,6 +147,8 @@ def build_config(args):
         ppo["bc_epochs"] = args.bc_epochs
     if args.bc_weight is not None:
         ppo["bc_weight"] = args.bc_weight
+    elif args.bc_warm_start == 0:
+        ppo["bc_weight"] = 0.0  # no demonstrations, so no DAPG term (the preset's 1.0)
     if args.seed is not None:
         top["seed"] = args.seed
     if args.max_actions is not None:
@@ -150,8 +159,10 @@ def build_config(args):
         top["w_stall"] = args.w_stall
     if args.w_distance is not None:
         top["w_distance"] = args.w_distance
-    if args.mask_undo:
-        top["mask_undo"] = True
+    if args.mask_undo is not None:
+        top["mask_undo"] = args.mask_undo
+    if args.mask_revisit is not None:
+        top["mask_revisit"] = args.mask_revisit
     if args.trials is not None:
         top["eval_trials"] = args.trials
     pre = {}

@@ -49,3 +49,29 @@ def restore(mgr: ocp.CheckpointManager, step: int, template):
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
     out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
     return out["state"]
+
+
+def restore_agent(mgr: ocp.CheckpointManager, step: int, params, norm):
+    """(params, normaliser, env steps) of ``step``, given templates of the first two.
+
+    Only these three are read out of the saved ``TrainState``: its other parts
+    (env states, optimiser state) may have another structure than today's
+    (an env state field added since the run), which does not concern a policy.
+    A checkpoint whose parameters do not match ``params``' structure or shapes
+    raises ``ValueError``.
+    """
+    raw = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    want = {"params": params, "norm": {"mean": norm.mean, "std": norm.std}}
+    got = {"params": raw["params"], "norm": dict(raw["norm"])}
+    if jax.tree.structure(want) != jax.tree.structure(got):
+        raise ValueError(f"checkpoint {step}: its parameters do not have this agent's structure")
+
+    def cast(t, x):
+        if tuple(t.shape) != tuple(x.shape):
+            raise ValueError(f"checkpoint {step}: a parameter of shape {tuple(x.shape)} where "
+                             f"this agent has {tuple(t.shape)}")
+        return jax.numpy.asarray(x, t.dtype)
+
+    out = jax.tree.map(cast, want, got)
+    return out["params"], type(norm)(**out["norm"]), int(raw["env_steps"])
+

@@ -241,7 +241,8 @@ class PPOConfig:
             raise ValueError(f"{c}.bc_weight needs bc_trials > 0 (the demonstrations)")
         if self.bc_weight and not self.encoder_frozen:
             raise ValueError(f"{c}.bc_weight needs a frozen encoder (the demonstrations' "
-                             "states are computed once)")
+                             "states are computed once); set it to 0 (--bc-weight 0) to "
+                             "fine-tune the encoder")
         if self.restart_source == "explorer" and not self.restart_share:
             raise ValueError(f"{c}.restart_source 'explorer' needs restart_share > 0 "
                              "(the share of episodes that start from the explorer's states)")
@@ -282,6 +283,9 @@ class TrainConfig:
       wall until the action limit (docs/agents.md); 0 is the paper's form.
     mask_undo: the env's ``mask_undo`` (the action mask leaves out the
       inverse of the last moving action; not the paper's).
+    mask_revisit: the env's ``mask_revisit`` (H: the action mask leaves out
+      the actions that would return to one of the last H actuations; 0 = off,
+      not the paper's).
     reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
       jitter fields at their defaults) in training and evaluation.
     log_every: updates between logged scalars and checkpoints.
@@ -299,6 +303,7 @@ class TrainConfig:
     w_progress: float = 100.0
     w_stall: float = 0.3
     mask_undo: bool = False
+    mask_revisit: int = 0
     seed: int = 0
     log_every: int = 5
     encoder: EncoderConfig = EncoderConfig()
@@ -330,7 +335,7 @@ class TrainConfig:
                     n_backbone=self.n_backbone, max_actions=self.max_actions,
                     w_distance=self.w_distance, w_angle=self.w_angle,
                     w_progress=self.w_progress, w_stall=self.w_stall,
-                    mask_undo=self.mask_undo)
+                    mask_undo=self.mask_undo, mask_revisit=self.mask_revisit)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -341,7 +346,17 @@ def preset(name: str, **changes) -> TrainConfig:
     if name == "small":
         # The encoder frozen in stage III: fine-tuning it through the CNN made an
         # update 2.5x slower on two cores (docs/agents.md), more than the budget.
-        cfg = TrainConfig(ppo=PPOConfig(freeze_encoder=True))
+        # From the reward alone PPO has not reached a target on two cores'
+        # budget (docs/agents.md), so the small preset warm-starts the actor
+        # on 64 scripted explorer episodes and keeps imitating them (DAPG),
+        # with the stall cost at 0.05, c2 0.001 and the undo and revisit masks:
+        # the recipe that reached UL5 (not the paper's; --bc-warm-start 0
+        # --bc-weight 0 --w-stall 0 --entropy 0.01 --no-mask-undo --mask-revisit 0
+        # is closer to it).
+        cfg = TrainConfig(
+            w_stall=0.05, mask_undo=True, mask_revisit=16,
+            ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=400_000,
+                          c2=0.001, bc_trials=64, bc_weight=1.0))
     elif name == "paper":
         cfg = TrainConfig(
             preset="paper", image_size=128, eval_trials=80,

@@ -373,12 +373,10 @@ class Run:
         if step is None:
             raise ValueError(f"{self.logdir}: no checkpoint")
         p = 3 * self.cfg.n_backbone
-        params = init_params(self.agent, self.cfg, jax.random.PRNGKey(0))
-        norm = Normaliser(jnp.zeros(p), jnp.ones(p))
-        # Only shapes are needed for the template: no env reset is computed.
-        template = jax.eval_shape(lambda: self.init_train_state(params, norm))
-        ts = ckpt.restore(mgr, step, template)
-        return ts.params, ts.norm, int(ts.env_steps)
+        params = jax.eval_shape(lambda: init_params(self.agent, self.cfg, jax.random.PRNGKey(0)))
+        norm = Normaliser(jax.ShapeDtypeStruct((p,), jnp.float32),
+                          jax.ShapeDtypeStruct((p,), jnp.float32))
+        return ckpt.restore_agent(mgr, step, params, norm)
 
     def train(self, params, norm, resume: bool = False, max_updates: int | None = None):
         """Stage III; returns the final ``TrainState`` (checkpointed every ``log_every``)."""

@@ -67,6 +67,11 @@ def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
     # The checkpoint round trip: config and latest step.
     cfg, step = ckpt.saved_config(tmp_path / "split")
     assert cfg == tiny_run.cfg and step == 4
+    # The policy alone (what evaluate loads): the resumed run's parameters.
+    p, n, steps = tiny_run.at(tmp_path / "split").load_agent()
+    assert all(np.array_equal(a, b) for a, b in
+               zip(jax.tree.leaves(p), leaves_b, strict=True)) and steps == 4 * 4 * 8
+    assert np.array_equal(n.mean, resumed.norm.mean)
     rows = (tmp_path / "split" / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4 and rows[0].startswith("update,env_steps")
     logged = list(csv.DictReader(rows))
@@ -216,3 +221,15 @@ def test_the_options_reach_the_config():
             p.restart_share) == (8, 1e-4, 0.0, 16, 5, 100, 0.25)
     with pytest.raises(ValueError, match="bc_trials"):
         train.build_config(train.parse(["--bc-warm-start", "-2"]))
+    # The small preset's recipe, and the way back to the paper's form.
+    small = train.build_config(train.parse([]))
+    assert (small.ppo.bc_trials, small.ppo.bc_weight, small.mask_undo, small.mask_revisit,
+            small.w_stall, small.ppo.c2) == (64, 1.0, True, 16, 0.05, 0.001)
+    plain = train.build_config(train.parse(
+        ["--bc-warm-start", "0", "--no-mask-undo", "--mask-revisit", "0", "--w-stall", "0"]))
+    assert (plain.ppo.bc_trials, plain.ppo.bc_weight, plain.mask_undo, plain.mask_revisit,
+            plain.w_stall) == (0, 0.0, False, 0, 0.0)
+    with pytest.raises(ValueError, match="mask_revisit"):
+        train.build_config(train.parse(["--mask-revisit", "-1"]))
+    with pytest.raises(ValueError, match="--bc-weight 0"):
+        train.build_config(train.parse(["--fine-tune-encoder"]))
