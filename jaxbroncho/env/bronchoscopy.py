@@ -86,7 +86,9 @@ class EnvState:
         inverse in it). All False on reset.
       visited: (H, 6) float: the last H actuation vectors (``Actuation.vector``)
         the robot moved to, newest last, the current one included; H =
-        ``EnvConfig.mask_revisit`` (0: empty). The reset's actuation fills it.
+        ``EnvConfig.mask_revisit``. The reset's actuation fills it. With the
+        option off, one row that nothing reads (orbax cannot save an empty
+        array).
     """
 
     robot: physics.RobotState
@@ -248,7 +250,7 @@ class BronchoEnv(Env):
             brightness=brightness,
             restarted=jnp.zeros((), bool),
             blocked=jnp.zeros(NUM_ACTIONS, bool),
-            visited=jnp.tile(robot.actuation.vector, (self.config.mask_revisit, 1)),
+            visited=jnp.tile(robot.actuation.vector, (max(self.config.mask_revisit, 1), 1)),
         )
         k, _ = locate(
             physics.tip_pose(model, robot)[0], self.tasks.lines[task], self.tasks.num[task], es.k
@@ -427,6 +429,8 @@ class BronchoEnv(Env):
         """(12,) bool: the actions whose commanded actuation (``physics.action_targets``)
         is within half a step (``physics.step_units``) in every slot of one in
         ``EnvState.visited`` (all False when ``mask_revisit`` is 0)."""
+        if not self.config.mask_revisit:
+            return jnp.zeros(NUM_ACTIONS, bool)
         targets = physics.action_targets(model, es.robot.actuation)  # (12, 6)
         unit = physics.step_units(model, targets.dtype)
         gap = jnp.max(jnp.abs(targets[:, None, :] - es.visited[None]) / unit, axis=-1)  # (12, H)

@@ -309,7 +309,7 @@ def test_mask_revisit_leaves_out_the_actions_that_return_to_a_visited_actuation(
     import dataclasses
 
     es = first_state.pipeline_state
-    assert es.visited.shape == (0, 6)  # off by default: nothing remembered
+    assert es.visited.shape == (1, 6)  # off by default: one row, never read
     model = env.robot_model(es.stiffness)
     v = es.robot.actuation.vector
     u = physics.step_units(model)
