@@ -82,9 +82,11 @@ def main(argv=None) -> None:
         print(f"[3/3] agent: the staged encoder and PPO on {args.train_task}, "
               f"{args.train_steps} env steps, then {args.eval_trials} evaluation trials")
         video_agent = out / "agent" / f"{args.train_task.lower().replace(':', '_')}.gif"
-        # 32 environments: the small preset's 256 would make 30k steps 3 updates.
+        # 32 environments: the small preset's 64 would make 30k steps 14 updates;
+        # 16 demonstrations of the short generation-3 path, not the preset's 64.
         argv_train = ["--task", args.train_task, "--case", args.case, "--steps",
-                      str(args.train_steps), "--envs", "32", "--trials", str(args.eval_trials),
+                      str(args.train_steps), "--envs", "32", "--bc-warm-start", "16",
+                      "--trials", str(args.eval_trials),
                       "--logdir", str(out / "agent"), "--out", str(video_agent)]
         agent = train.run(train.parse(argv_train))
         print(f"      wrote {video_agent}, {out / 'agent' / 'learning_curve.png'}, "
