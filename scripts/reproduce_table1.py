@@ -1,0 +1,210 @@
+"""Table I of the paper on this simulator: 7 methods x 3 tasks, trained and evaluated.
+
+    python scripts/reproduce_table1.py                 # the full run (resumable)
+    python scripts/reproduce_table1.py --quick         # a reduced run (small budgets)
+    python scripts/reproduce_table1.py --tasks UL5 --methods aea bronchocopilot
+
+Each (task, method) is a subprocess of the package's own commands, and its
+result is kept as ``ROOT/TASK/METHOD.json`` (ROOT: ``runs/table1``, or
+``runs/table1-quick``), with the command's log beside it; a finished pair is
+not run again, so a killed run continues where it stopped (``--redo`` runs
+the named pairs again). The methods:
+
+- ``aea``: ``evaluate --method aea`` (the image-based centreline follower);
+- ``dqnn``: ``agents.dqn`` (a DQN on the images), then ``evaluate --method dqnn``;
+- ``wo_p``, ``wo_v``, ``concat``, ``sum``, ``bronchocopilot``: ``train`` with
+  ``--modality vision``, ``--modality proprio``, ``--fusion concat``,
+  ``--fusion sum`` or nothing (the small preset, all stages), then
+  ``evaluate`` over the seeds. The variants of one task share the stage I
+  dataset and the explorer demonstrations (copied from the first finished
+  variant of the task: the same env config and seed make them the same).
+
+SR is the mean and standard deviation over ``--seeds`` reset seeds of
+``--trials`` trials each; NA and TL over the successful trials; F max and F avg
+in the paper's 0.1 N. Writes ``OUT/table1.csv`` (one row per method and task:
+method, task, sr, sr_std, na, tl, f_max, f_avg) and ``OUT/table1.md`` (the
+table with the paper's numbers beside ours, and each pair's wall time),
+``OUT`` = docs/results (``--quick``: ``ROOT``), after every finished pair.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+TASKS = ("UL5", "UR5", "LL5")
+METHODS = ("aea", "dqnn", "wo_p", "wo_v", "concat", "sum", "bronchocopilot")
+VARIANTS = {"wo_p": ["--modality", "vision"], "wo_v": ["--modality", "proprio"],
+            "concat": ["--fusion", "concat"], "sum": ["--fusion", "sum"], "bronchocopilot": []}
+LABELS = {"aea": "AEA", "dqnn": "DQNN", "wo_p": "w/o P", "wo_v": "w/o V", "concat": "concat",
+          "sum": "sum", "bronchocopilot": "BronchoCopilot"}
+# The paper's Table I, SR % (upper-left, upper-right, lower-left); its other
+# columns are given for BronchoCopilot only (NA, TL).
+PAPER_SR = {"aea": (54.3, 76.2, 89.8), "dqnn": (0.0, 0.0, 23.8), "wo_p": (43.6, 57.7, 92.6),
+            "wo_v": (91.2, 73.3, 86.7), "concat": (91.5, 82.7, 63.3),
+            "sum": (83.4, 85.6, 28.6), "bronchocopilot": (97.1, 95.5, 91.3)}
+PAPER_NA_TL = {"UL5": (223, 0.96), "UR5": (289, 0.95), "LL5": (270, 1.01)}
+COLUMNS = ("method", "task", "sr", "sr_std", "na", "tl", "f_max", "f_avg")
+# Shared by the variants of a task (the stage I dataset, the demonstrations).
+SHARED = ("dataset.npz", "dataset.json", "demos.npz", "demos.json")
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--trials", type=int, default=None, help="per seed (80; --quick 8)")
+    ap.add_argument("--seeds", type=int, default=None, help="reset seeds (3; --quick 1)")
+    ap.add_argument("--dqnn-steps", type=int, default=None,
+                    help="DQNN env steps (100,000; --quick 5,000)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a reduced run: 20,000 PPO steps on 32 envs, 8 demonstrations, "
+                         "fewer trials and seeds; checks the pipeline, not the paper's claim")
+    ap.add_argument("--root", default=None, help="run folders (runs/table1[-quick])")
+    ap.add_argument("--out", default=None, help="tables (docs/results; --quick: ROOT)")
+    ap.add_argument("--redo", action="store_true", help="run the named pairs again")
+    args = ap.parse_args(argv)
+    q = args.quick
+    if args.trials is None:
+        args.trials = 8 if q else 80
+    if args.seeds is None:
+        args.seeds = 1 if q else 3
+    if args.dqnn_steps is None:
+        args.dqnn_steps = 5_000 if q else 100_000
+    args.root = Path(args.root or ("runs/table1-quick" if q else "runs/table1"))
+    args.out = Path(args.out or (args.root if q else "docs/results"))
+    if args.trials < 1 or args.seeds < 1 or args.dqnn_steps < 1:
+        ap.error("--trials, --seeds and --dqnn-steps must be at least 1")
+    return args
+
+
+def _module(name: str, argv: list[str], log: Path) -> dict:
+    """Run ``python -m name argv --json``; its last stdout line as a dict.
+    Its stderr goes to ``log``; a failure raises ``SystemExit`` naming the log."""
+    cmd = [sys.executable, "-m", name, *argv, "--json", "--no-progress"]
+    with log.open("a") as err:
+        err.write(f"$ {' '.join(cmd)}\n")
+        err.flush()
+        done = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
+    lines = done.stdout.strip().splitlines()
+    if done.returncode or not lines:
+        raise SystemExit(f"reproduce_table1: `{' '.join(cmd)}` failed (rc {done.returncode}); "
+                         f"see {log}")
+    return json.loads(lines[-1])
+
+
+def _evaluate(run: Path | None, method: str, task: str, args, log: Path) -> dict:
+    argv = [str(run)] if run is not None else ["--task", task]
+    if method in ("aea", "dqnn"):
+        argv += ["--method", method]
+    return _module("jaxbroncho.evaluate", argv + ["--trials", str(args.trials),
+                                                  "--seeds", str(args.seeds),
+                                                  "--greedy-only"], log)
+
+
+def _share_inputs(task_dir: Path, run: Path) -> None:
+    """Copy a finished variant's dataset and demonstrations into ``run`` (new)."""
+    run.mkdir(parents=True, exist_ok=True)
+    for sibling in sorted(task_dir.iterdir()):
+        if sibling.is_dir() and sibling != run and (sibling / "dataset.npz").exists():
+            for name in SHARED:
+                if (sibling / name).exists() and not (run / name).exists():
+                    shutil.copy2(sibling / name, run / name)
+            return
+
+
+def run_pair(task: str, method: str, args) -> dict:
+    """Train (where the method trains) and evaluate one pair; its result row."""
+    task_dir = args.root / task
+    task_dir.mkdir(parents=True, exist_ok=True)
+    log = task_dir / f"{method}.log"
+    t0 = time.perf_counter()
+    if method == "aea":
+        ev = _evaluate(None, method, task, args, log)
+        trained = {}
+    elif method == "dqnn":
+        run = task_dir / "dqnn"
+        trained = _module("jaxbroncho.agents.dqn", ["--task", task, "--steps",
+                                                    str(args.dqnn_steps), "--logdir", str(run)],
+                          log)
+        ev = _evaluate(run, method, task, args, log)
+    else:
+        run = task_dir / method
+        _share_inputs(task_dir, run)
+        quick = ["--steps", "20000", "--envs", "32", "--bc-warm-start", "8"] if args.quick else []
+        # One trial in train's own evaluation: the table's is the seeds' below.
+        trained = _module("jaxbroncho.train", ["--task", task, "--logdir", str(run), "--trials",
+                                               "1", *quick, *VARIANTS[method]], log)
+        ev = _evaluate(run, method, task, args, log)
+    row = {"method": method, "task": task, "sr": ev["sr"], "sr_std": ev["sr_std"],
+           "na": ev["na"], "tl": ev["tl"], "f_max": ev["f_max_01n"], "f_avg": ev["f_avg_01n"],
+           "wall_s": round(time.perf_counter() - t0, 1), "trials": args.trials,
+           "seeds": args.seeds, "train": {k: trained[k] for k in ("env_steps", "wall_s")
+                                          if k in trained}}
+    return row
+
+
+def _fmt(x, digits=1):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def write_tables(rows: list[dict], out: Path, args) -> None:
+    """``table1.csv`` and ``table1.md`` from the finished rows."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "table1.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r[k] is None else round(r[k], 3) if isinstance(r[k], float)
+                            else r[k]) for k in COLUMNS})
+    lines = ["# Table I on this simulator", "",
+             f"{args.trials} trials x {args.seeds} reset seeds per pair"
+             f"{' (--quick: reduced budgets, not the paper claim)' if args.quick else ''}; "
+             "SR in %, mean +- std over the seeds; NA and TL over the successful trials; "
+             "F in 0.1 N. The paper's SR (another simulator and anatomy) in brackets.", "",
+             "| method | task | SR (paper) | NA (paper) | TL (paper) | F max | F avg | wall |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        i = TASKS.index(r["task"])
+        na_p, tl_p = PAPER_NA_TL[r["task"]] if r["method"] == "bronchocopilot" else ("", "")
+        lines.append(
+            f"| {LABELS[r['method']]} | {r['task']} | {_fmt(r['sr'])} +- {_fmt(r['sr_std'])} "
+            f"({PAPER_SR[r['method']][i]}) | {_fmt(r['na'], 0)} ({na_p}) | "
+            f"{_fmt(r['tl'], 2)} ({tl_p}) | {_fmt(r['f_max'])} | {_fmt(r['f_avg'])} | "
+            f"{r['wall_s'] / 60:.0f} min |".replace(" ()", ""))
+    lines += ["", "Made by `python scripts/reproduce_table1.py"
+              f"{' --quick' if args.quick else ''}`; each pair's command and log are in "
+              f"`{args.root}/TASK/METHOD.log`."]
+    (out / "table1.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
+    rows = []
+    for task in args.tasks:
+        for method in args.methods:
+            done = args.root / task / f"{method}.json"
+            if done.exists() and not args.redo:
+                row = json.loads(done.read_text())
+                print(f"{task} {method}: kept ({done})", flush=True)
+            else:
+                done.parent.mkdir(parents=True, exist_ok=True)
+                print(f"{task} {method}: running (log {done.with_suffix('.log')})", flush=True)
+                row = run_pair(task, method, args)
+                done.write_text(json.dumps(row, indent=1))  # only once it has finished
+                print(f"{task} {method}: SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min",
+                      flush=True)
+            rows.append(row)
+            write_tables(rows, args.out, args)
+    print(json.dumps({"rows": len(rows), "csv": str(args.out / "table1.csv"),
+                      "md": str(args.out / "table1.md")}))
+
+
+if __name__ == "__main__":
+    main()

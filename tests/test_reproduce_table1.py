@@ -1,0 +1,57 @@
+"""scripts/reproduce_table1.py without training: the tables it writes and its resume
+(the commands it runs are the package's own, tested in their layers)."""
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).parents[1] / "scripts" / "reproduce_table1.py"
+
+
+@pytest.fixture()
+def table1():
+    spec = importlib.util.spec_from_file_location("reproduce_table1", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_tables_and_resume(table1, tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def fake(task, method, args):
+        calls.append((task, method))
+        sr = 50.0 if method == "aea" else 0.0
+        return {"method": method, "task": task, "sr": sr, "sr_std": 1.5,
+                "na": 100.0 if sr else None, "tl": 1.0 if sr else None, "f_max": 20.5,
+                "f_avg": 9.25, "wall_s": 120.0, "trials": args.trials, "seeds": args.seeds}
+
+    monkeypatch.setattr(table1, "run_pair", fake)
+    argv = ["--quick", "--tasks", "UL5", "LL5", "--methods", "aea", "bronchocopilot",
+            "--root", str(tmp_path / "runs")]
+    table1.main(argv)
+    assert calls == [("UL5", "aea"), ("UL5", "bronchocopilot"), ("LL5", "aea"),
+                     ("LL5", "bronchocopilot")]
+    rows = list(csv.DictReader((tmp_path / "runs" / "table1.csv").open()))
+    assert list(rows[0]) == ["method", "task", "sr", "sr_std", "na", "tl", "f_max", "f_avg"]
+    assert [(r["method"], r["task"], r["sr"], r["na"]) for r in rows] == [
+        ("aea", "UL5", "50.0", "100.0"), ("bronchocopilot", "UL5", "0.0", ""),
+        ("aea", "LL5", "50.0", "100.0"), ("bronchocopilot", "LL5", "0.0", "")]
+    md = (tmp_path / "runs" / "table1.md").read_text()
+    assert "| AEA | UL5 | 50.0 +- 1.5 (54.3) |" in md  # the paper's SR beside ours
+    assert "| BronchoCopilot | LL5 | 0.0 +- 1.5 (91.3) | - (270) | - (1.01) |" in md
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == 4
+    # Finished pairs are kept: a second run trains nothing, --redo runs them again.
+    calls.clear()
+    table1.main(argv)
+    assert calls == []
+    table1.main(argv[:3] + ["--methods", "aea", "--root", str(tmp_path / "runs"), "--redo"])
+    assert calls == [("UL5", "aea")]
+
+
+def test_bad_counts_are_refused(table1):
+    with pytest.raises(SystemExit):
+        table1.parse(["--trials", "0"])
