@@ -14,7 +14,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("JAXBRONCHO_CACHE", str(ROOT / ".cache" / "jaxbroncho"))
 
+# isort: off
+import jaxbroncho  # noqa: E402,F401  before jax: hoisted constants (jaxbroncho/__init__.py)
 import jax  # noqa: E402
+# isort: on
 
 jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".cache" / "jax"))
