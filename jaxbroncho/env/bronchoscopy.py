@@ -172,10 +172,28 @@ class BronchoEnv(Env):
     # The fixed data a step reads, which ``replace`` may swap.
     DATA = ("tasks", "grid", "contact", "field")
 
+    # The config fields that only enter the step's arithmetic: changing them
+    # needs no new task table, grid, camera or fields.
+    SETTINGS = ("w_distance", "w_angle", "w_progress", "w_stall", "break_penalty",
+                "goal_reward", "success_radius", "max_actions", "force_exit", "angle_exit",
+                "path_exit", "proprio_scale", "prior", "mask_undo", "mask_revisit",
+                "stiffness_jitter", "insertion_jitter", "bend_jitter")
+
+    def with_settings(self, **changes) -> BronchoEnv:
+        """A shallow copy (the same fixed data, nothing rebuilt) with some of the
+        config's ``SETTINGS`` changed (reward weights, exits, masks, jitter),
+        checked as ``EnvConfig`` checks them. ``ValueError`` for a field that
+        would need the env built again (case, task, image size, ...)."""
+        bad = sorted(set(changes) - set(self.SETTINGS))
+        if bad:
+            raise ValueError(f"BronchoEnv.with_settings: {bad} change the fixed data; build a "
+                             f"new BronchoEnv (settings: {', '.join(self.SETTINGS)})")
+        return self._shallow(config=dataclasses.replace(self.config, **changes))
+
     def with_max_actions(self, max_actions: int) -> BronchoEnv:
         """A shallow copy (the same fixed data, nothing rebuilt) whose episodes are
         truncated after ``max_actions`` actions (``EnvConfig.max_actions``, checked)."""
-        return self._shallow(config=dataclasses.replace(self.config, max_actions=max_actions))
+        return self.with_settings(max_actions=max_actions)
 
     def replace(self, **data) -> BronchoEnv:
         """A shallow copy of this env with some of its fixed data replaced.

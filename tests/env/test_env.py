@@ -279,9 +279,8 @@ def test_mask_undo_leaves_the_inverse_of_the_last_moving_action_out(env, first_s
     same slot's other sign) in the blocked set, so the observed mask offers
     every action but that one; a stalled action joins the set as without it;
     without ``mask_undo`` a moving action clears the set."""
-    import dataclasses
 
-    undo = env._shallow(config=dataclasses.replace(env.config, mask_undo=True))
+    undo = env.with_settings(mask_undo=True)
     none = np.zeros(12, bool)
     yes, no = jnp.asarray(True), jnp.asarray(False)
     for action, inverse in ((0, 1), (1, 0), (2, 3), (5, 4), (6, 7), (9, 8), (11, 10)):
@@ -306,7 +305,6 @@ def test_mask_revisit_leaves_out_the_actions_that_return_to_a_visited_actuation(
     endoscope's bend +x (0.4 step off in another slot); 0.6 step off is not a
     revisit. When every action would revisit, the rule is dropped. The memory
     rolls only on a step that moved."""
-    import dataclasses
 
     es = first_state.pipeline_state
     assert es.visited.shape == (1, 6)  # off by default: one row, never read
@@ -316,13 +314,13 @@ def test_mask_revisit_leaves_out_the_actions_that_return_to_a_visited_actuation(
     e = jnp.eye(6)
     visited = jnp.stack([v - u * e[0], v + u * e[1], v + u * (e[4] + 0.4 * e[5]),
                          v + u * (e[3] + 0.6 * e[5])])
-    rev = env._shallow(config=dataclasses.replace(env.config, mask_revisit=4))
+    rev = env.with_settings(mask_revisit=4)
     es4 = es.replace(visited=visited)
     assert np.flatnonzero(np.asarray(rev.revisits(model, es4))).tolist() == [1, 2, 8]
     assert np.flatnonzero(~np.asarray(rev.action_mask(model, es4))).tolist() == [1, 2, 8]
     assert not np.asarray(env.revisits(model, es)).any()
     # Every target remembered: the rule is dropped, the mask is the plain one.
-    everything = rev._shallow(config=dataclasses.replace(env.config, mask_revisit=12))
+    everything = env.with_settings(mask_revisit=12)
     es12 = es.replace(visited=physics.action_targets(model, es.robot.actuation))
     assert np.asarray(everything.revisits(model, es12)).all()
     np.testing.assert_array_equal(everything.action_mask(model, es12), env.action_mask(model, es))
@@ -331,7 +329,9 @@ def test_mask_revisit_leaves_out_the_actions_that_return_to_a_visited_actuation(
     np.testing.assert_array_equal(rolled, np.concatenate([visited[1:], w[None]]))
     np.testing.assert_array_equal(rev.next_visited(visited, w, jnp.asarray(False)), visited)
     with pytest.raises(ValueError, match="mask_revisit"):
-        EnvConfig(mask_revisit=-1)
+        env.with_settings(mask_revisit=-1)
+    with pytest.raises(ValueError, match="change the fixed data"):
+        env.with_settings(task="UR5")
 
 
 def test_prior_through_step(env, jitted, first_state, prior_env):
