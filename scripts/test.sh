@@ -8,5 +8,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-.venv/bin/python -m ruff check jaxbroncho tests
+.venv/bin/python -m ruff check .  # the package, tests, scripts and notebooks
 exec .venv/bin/python -m pytest -n "${JAXBRONCHO_TEST_WORKERS:-2}" --dist loadgroup --no-loadscope-reorder "$@"

@@ -428,9 +428,10 @@ class BronchoEnv(Env):
         ``action_mask``; a policy may use it to leave spent actions out
         (``PPOConfig.mask_actions``).
         """
-        moves = physics.action_moves(model, es.robot.actuation, BLOCKED_FRACTION)
+        targets = physics.action_targets(model, es.robot.actuation)  # (12, 6)
+        moves = physics.action_moves(model, es.robot.actuation, BLOCKED_FRACTION, targets)
         free = moves & ~es.blocked
-        fresh = free & ~self.revisits(model, es)
+        fresh = free & ~self.revisits(model, es, targets)
         moves = jnp.where(jnp.any(fresh), fresh, jnp.where(jnp.any(free), free, moves))
         if self.config.prior:
             moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
@@ -443,13 +444,17 @@ class BronchoEnv(Env):
         t = self.tasks
         return robot.nodes[-1] - robot.nodes[-3], t.ends[task, k] - t.starts[task, k]
 
-    def revisits(self, model: physics.RobotModel, es: EnvState) -> jax.Array:
+    def revisits(self, model: physics.RobotModel, es: EnvState,
+                 targets: jax.Array | None = None) -> jax.Array:
         """(12,) bool: the actions whose commanded actuation (``physics.action_targets``)
         is within half a step (``physics.step_units``) in every slot of one in
-        ``EnvState.visited`` (all False when ``mask_revisit`` is 0)."""
+        ``EnvState.visited`` (all False when ``mask_revisit`` is 0). ``targets``:
+        ``physics.action_targets`` of the state's actuation (12, 6), where the
+        caller has it."""
         if not self.config.mask_revisit:
             return jnp.zeros(NUM_ACTIONS, bool)
-        targets = physics.action_targets(model, es.robot.actuation)  # (12, 6)
+        if targets is None:
+            targets = physics.action_targets(model, es.robot.actuation)  # (12, 6)
         unit = physics.step_units(model, targets.dtype)
         gap = jnp.max(jnp.abs(targets[:, None, :] - es.visited[None]) / unit, axis=-1)  # (12, H)
         return jnp.any(gap < 0.5, axis=-1)

@@ -82,24 +82,29 @@ def action_delta(model: RobotModel, action: jax.Array, dtype=jnp.float32) -> jax
     return jnp.zeros(6, dtype).at[slot].set(sign * size)
 
 
+def action_deltas(model: RobotModel, dtype=jnp.float32) -> jax.Array:
+    """(12, 6): ``action_delta`` of every action, row i for action i."""
+    return jax.vmap(lambda a: action_delta(model, a, dtype))(jnp.arange(NUM_ACTIONS))
+
+
 def action_targets(model: RobotModel, act: Actuation) -> jax.Array:
     """(12, 6): the actuation vector (``Actuation.vector`` units) each action
     commands from ``act``, clipped to the limits (``clip_actuation``); what the
     step reaches unless the robot stalls against the wall."""
     v = act.vector
-    deltas = jax.vmap(lambda a: action_delta(model, a, v.dtype))(jnp.arange(NUM_ACTIONS))
     return jax.vmap(lambda d: clip_actuation(model, Actuation.from_vector(v + d))[0].vector)(
-        deltas)
+        action_deltas(model, v.dtype))
 
 
 def step_units(model: RobotModel, dtype=jnp.float32) -> jax.Array:
     """(6,) one action's step per actuation slot (m for the two translations,
-    rad for the four bends): the unit in which two actuations are compared."""
-    t, b = model.step_translation, model.step_bend
-    return jnp.asarray([t, b, b, t, b, b], dtype)
+    rad for the four bends): the unit in which two actuations are compared.
+    Read off ``action_deltas`` (each slot is moved by two actions, +/- its step)."""
+    return jnp.max(jnp.abs(action_deltas(model, dtype)), axis=0)
 
 
-def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25) -> jax.Array:
+def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25,
+                 targets: jax.Array | None = None) -> jax.Array:
     """(12,) bool: which actions still move the actuation from ``act``.
 
     An action at a limit is clipped to a no-op (``clip_actuation``): the
@@ -108,12 +113,13 @@ def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25) 
     ``min_fraction`` of its step (in its own unit, m or rad), so an action that
     would gain a sliver before the limit counts as spent too. Nothing here sees
     contact: an insertion that stalls against the wall still counts as moving.
+    ``targets``: ``action_targets(model, act)`` (12, 6) where the caller has it.
     """
     v = act.vector
-    deltas = jax.vmap(lambda a: action_delta(model, a, v.dtype))(jnp.arange(NUM_ACTIONS))
-    moved = action_targets(model, act) - v
-    step = jnp.sqrt(jnp.sum(deltas**2, -1))
-    return jnp.sqrt(jnp.sum(moved**2, -1)) >= min_fraction * step
+    if targets is None:
+        targets = action_targets(model, act)
+    step = jnp.sqrt(jnp.sum(action_deltas(model, v.dtype) ** 2, -1))
+    return jnp.sqrt(jnp.sum((targets - v) ** 2, -1)) >= min_fraction * step
 
 
 def check_action(action) -> None:

@@ -20,6 +20,7 @@ from jaxbroncho.physics import (
     make_model,
     solve,
     step,
+    step_units,
     tip_pose,
     validate,
 )
@@ -101,6 +102,8 @@ def test_action_moves_marks_the_actions_spent_at_a_limit():
         return np.asarray(action_moves(model, Actuation.from_vector(jnp.asarray(v))))
 
     assert moves(v0).all()  # the start is inside every limit
+    t, b = TINY.step_translation, TINY.step_bend  # slots: insertion, 2 bends, x 2 tubes
+    np.testing.assert_allclose(np.asarray(step_units(model)), [t, b, b, t, b, b], rtol=1e-6)
     # Fully inserted, the endoscope fully retracted: insert (0) and retract (7) spent.
     v = v0.copy()
     v[0], v[3] = TINY.insertion_max, TINY.extension_min
