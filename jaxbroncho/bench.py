@@ -2,11 +2,12 @@
 
 Each subcommand prints one JSON object as its last line with ``what``,
 ``batch``, ``seconds``, ``per_s`` (after compilation), ``compile_s`` and
-``devices`` (DESIGN.md; ``check_report`` refuses a report that lacks one).
+``devices`` (``CONTRACT``; ``check_report`` refuses a report that lacks one
+or has one of the wrong type, before it is printed).
 Without ``--json`` a table of the fields comes first. ``COMMANDS`` maps each
 subcommand to its layer's bench: ``jaxbroncho.physics.bench``, ``jaxbroncho.render.bench``,
-``jaxbroncho.env.bench`` and ``jaxbroncho.agents.bench``; this module only
-parses the arguments and prints.
+``jaxbroncho.env.bench`` and ``jaxbroncho.agents.bench``; this module parses
+the arguments, checks each report against the contract and prints it.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def bench_train(args) -> dict:
 COMMANDS = {"physics": bench_physics, "render": bench_render, "env": bench_env,
             "train": bench_train}
 
-# The fields every report carries (DESIGN.md), and those only the physics bench adds.
+# The fields every report carries, and those only the physics bench adds.
 CONTRACT = {"what": str, "batch": int, "seconds": float, "per_s": float, "compile_s": float,
             "devices": list}
 PHYSICS_CONTRACT = {"peer": str, "peer_per_s": float, "ratio": float}
@@ -106,7 +107,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=sorted(COMMANDS))
     ap.add_argument("--batch", type=_count(1), default=1024)
-    ap.add_argument("--steps", type=_count(1), default=5, help="timed env steps (physics, env)")
+    ap.add_argument("--steps", type=_count(1), default=5,
+                    help="what is timed: env steps (physics, env), PPO updates (train)")
     ap.add_argument("--warmup", type=_count(0), default=None,
                     help="physics: untimed env steps before timing (default 20)")
     ap.add_argument("--n-sheath", type=_count(1), default=None,

@@ -20,6 +20,7 @@ from flax import struct
 
 from jaxbroncho.airways.config import LOBE_NAMES, MAX_SUPPORTED_GENERATION
 from jaxbroncho.airways.tree import AirwayTree
+from jaxbroncho.checks import check_number
 
 # The paper's three tasks: 5th-generation targets in the upper-left,
 # upper-right and lower-left lobes. Upper-lobe targets are the most cranial
@@ -75,11 +76,8 @@ class TaskSpec:
     def __post_init__(self):
         if self.lobe not in LOBE_NAMES[1:]:
             raise ValueError(f"TaskSpec.lobe {self.lobe!r} unknown; use one of {LOBE_NAMES[1:]}")
-        if not (1 <= int(self.generation) <= MAX_SUPPORTED_GENERATION):
-            raise ValueError(
-                f"TaskSpec.generation = {self.generation} out of range "
-                f"[1, {MAX_SUPPORTED_GENERATION}]"
-            )
+        check_number("TaskSpec", "generation", self.generation, 1, MAX_SUPPORTED_GENERATION,
+                     integer=True)
         if self.rule not in RULES:
             raise ValueError(f"TaskSpec.rule {self.rule!r} unknown; use one of {RULES}")
 

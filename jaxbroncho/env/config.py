@@ -144,7 +144,10 @@ class EnvConfig:
         if self.task != RANDOM:
             task_spec(self.task)  # raises a ValueError naming the problem
         g0, g1 = self.random_generations
-        if not (1 <= g0 <= g1 <= MAX_SUPPORTED_GENERATION):
+        for g in (g0, g1):
+            check_number("EnvConfig", "random_generations", g, 1, MAX_SUPPORTED_GENERATION,
+                         integer=True)
+        if not g0 <= g1:
             raise ValueError(
                 f"EnvConfig.random_generations = {self.random_generations!r} must "
                 f"satisfy 1 <= lo <= hi <= {MAX_SUPPORTED_GENERATION}"

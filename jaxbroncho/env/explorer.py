@@ -337,9 +337,9 @@ def _outcomes(env: BronchoEnv, es: EnvState, candidates: jax.Array, cfg: Explore
             "excess_force": jnp.maximum(jnp.max(robot.contact_force) - cfg.force_soft, 0.0),
             "off": jnp.maximum(off - clearance, 0.0) / clearance,
             "stalled": robot.stalled.astype(jnp.float32),
-            "sheath_bend": jnp.sqrt(jnp.sum(commanded.actuation.sheath_bend ** 2)),
+            "sheath_bend": safe_norm(commanded.actuation.sheath_bend),
             "sheath_nonplanar": jnp.min(jnp.abs(commanded.actuation.sheath_bend)) / model.step_bend,
-            "reached": (jnp.sqrt(jnp.sum((tip - t.target[es.task]) ** 2))
+            "reached": (safe_norm(tip - t.target[es.task])
                         < env.config.success_radius).astype(jnp.float32),
         }
 

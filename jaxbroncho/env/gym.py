@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxbroncho import physics
 from jaxbroncho.env.bronchoscopy import NUM_ACTIONS, BronchoEnv
 from jaxbroncho.env.wrappers import ResampleAutoReset
 
@@ -79,12 +80,11 @@ class BronchoVectorEnv(VectorEnv):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(actions)
-        if a.shape != (self.num_envs,) or not np.issubdtype(a.dtype, np.integer):
+        if a.shape != (self.num_envs,):
             raise ValueError(
                 f"actions must be {self.num_envs} integers, got shape {a.shape} dtype {a.dtype}"
             )
-        if a.min() < 0 or a.max() >= NUM_ACTIONS:
-            raise ValueError(f"actions must lie in [0, {NUM_ACTIONS}), got {a.min()}..{a.max()}")
+        physics.check_actions(a)
         self._state = self._step(self._state, jnp.asarray(a, jnp.int32))
         s = self._state
         done = np.asarray(s.done) > 0

@@ -23,13 +23,18 @@ def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.sqrt(jnp.sum(x * x, axis) + 1e-18)
 
 
+def _segment_projections(p: jax.Array, pts: jax.Array):
+    """Projection of ``p`` (3,) on each segment of the polyline ``pts`` (P, 3):
+    (t (P-1,) in [0, 1], the fraction along each segment; d2 (P-1,) m^2, the
+    squared distance to each projection)."""
+    a, ab = pts[:-1], jnp.diff(pts, axis=0)
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
+    return t, jnp.sum((a + t[:, None] * ab - p) ** 2, -1)
+
+
 def _point_polyline_distance(p: jax.Array, line: jax.Array) -> jax.Array:
     """Distance from ``p`` (3,) to a polyline (P, 3), metres."""
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    t = jnp.clip(jnp.sum((p - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
-    d2 = jnp.sum((a + t[:, None] * ab - p) ** 2, -1)
-    return jnp.sqrt(jnp.min(d2) + 1e-18)
+    return jnp.sqrt(jnp.min(_segment_projections(p, line)[1]) + 1e-18)
 
 
 def branch_distances(p: jax.Array, lines: jax.Array, num: jax.Array) -> jax.Array:
@@ -84,10 +89,7 @@ def project_on_path(lines: jax.Array, num: jax.Array, tip: jax.Array, k=None):
     pts = jnp.where(valid[..., None], lines, lines[num - 1, -1]).reshape(nk * p, 3)
     seg = safe_norm(jnp.diff(pts, axis=0))
     s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
-    a, b = pts[:-1], pts[1:]
-    ab = b - a
-    t = jnp.clip(jnp.sum((tip - a) * ab, -1) / (jnp.sum(ab * ab, -1) + 1e-12), 0.0, 1.0)
-    d2 = jnp.sum((a + t[:, None] * ab - tip) ** 2, -1)
+    t, d2 = _segment_projections(tip, pts)
     if k is not None:
         branch = jnp.arange(nk * p - 1) // p
         d2 = jnp.where((branch >= k) & (branch <= k + 1), d2, jnp.inf)

@@ -10,6 +10,7 @@ from jaxbroncho.physics.actuation import (
     action_moves,
     action_targets,
     check_action,
+    check_actions,
     step_units,
 )
 from jaxbroncho.physics.config import (
@@ -48,6 +49,7 @@ __all__ = [
     "apply_actuation",
     "backbone",
     "check_action",
+    "check_actions",
     "contact_force_max",
     "contact_field",
     "contact_force_mean",

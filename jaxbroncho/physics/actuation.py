@@ -124,12 +124,23 @@ def action_moves(model: RobotModel, act: Actuation, min_fraction: float = 0.25,
 
 def check_action(action) -> None:
     """Raise ``ValueError`` for a concrete action index outside [0, 12)."""
-    if isinstance(action, jax.core.Tracer):
+    check_actions(action, "action", scalar=True)
+
+
+def check_actions(actions, name: str = "actions", scalar: bool = False) -> None:
+    """Raise ``ValueError`` unless the concrete ``actions`` (any shape; a scalar
+    with ``scalar``) are integers in [0, 12). Tracers pass (under jit the
+    action functions clip instead); bools are refused. ``name`` is how the
+    message names them. The one action check of every layer."""
+    if isinstance(actions, jax.core.Tracer):
         return
-    a = np.asarray(action)
-    if a.shape != () or not np.issubdtype(a.dtype, np.integer) or not 0 <= int(a) < NUM_ACTIONS:
+    a = np.asarray(actions)
+    ok = np.issubdtype(a.dtype, np.integer) and (a.shape == () or not scalar)
+    if not ok or (a.size and (a.min() < 0 or a.max() >= NUM_ACTIONS)):
+        kind = "a scalar int" if scalar else "ints"
+        got = repr(actions) if a.size <= 8 else f"dtype {a.dtype}, range {a.min()}..{a.max()}"
         raise ValueError(
-            f"action={action!r} must be a scalar int in [0, {NUM_ACTIONS}); order: "
+            f"{name}={got} must be {kind} in [0, {NUM_ACTIONS}); order: "
             + ", ".join(f"{i}={n}" for i, n in enumerate(ACTION_NAMES))
         )
 

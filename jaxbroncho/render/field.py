@@ -20,6 +20,8 @@ cameras or shading.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +37,7 @@ from jaxbroncho.airways.sdf import (
     grid_distance,
     grid_distance_and_gradient,
 )
+from jaxbroncho.checks import check_number
 
 
 @struct.dataclass
@@ -263,12 +266,9 @@ def bake_render_grid(
     Returns:
       the grid.
     """
-    if not spacing > 0:
-        raise ValueError(f"bake_render_grid spacing must be > 0 m, got {spacing}")
-    if not band >= 2 * spacing:
-        raise ValueError(
-            f"bake_render_grid band must be >= 2 * spacing = {2 * spacing} m, got {band}"
-        )
+    check_number("bake_render_grid", "spacing", spacing, 0.0, math.inf, lo_open=True,
+                 hi_open=True)
+    check_number("bake_render_grid", "band", band, 2 * spacing, math.inf, hi_open=True)
     if layout not in ("pool", "cells"):
         raise ValueError(f"bake_render_grid layout must be 'pool' or 'cells', got {layout!r}")
     lo = np.asarray(lo, np.float64)

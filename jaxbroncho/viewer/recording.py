@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxbroncho import physics
 from jaxbroncho.agents.data import Dataset
 
 FORMAT = "jaxbroncho-recording/1"
@@ -132,8 +133,10 @@ class Recording:
         if self.frames.shape[1] != 3 or self.frames.shape[2:] != self.next_frame.shape[1:]:
             raise RecordingError(f"{name!r}: frames {list(self.frames.shape)} and next_frame "
                                  f"{list(self.next_frame.shape)} do not match")
-        if n and (self.actions.min() < 0 or self.actions.max() >= 12):
-            raise RecordingError(f"{name!r}: actions outside [0, 12)")
+        try:
+            physics.check_actions(self.actions)
+        except ValueError as err:
+            raise RecordingError(f"{name!r}: {err}") from None
         if not np.all(np.isfinite(self.backbone)) or not np.all(np.isfinite(self.proprio)):
             raise RecordingError(f"{name!r}: non-finite backbone or proprio values")
         missing = [k for k in (*MATCH, "task") if k not in self.meta]

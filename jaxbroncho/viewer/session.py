@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxbroncho.env import EXIT_NAMES, NUM_ACTIONS, BronchoEnv
+from jaxbroncho import physics
+from jaxbroncho.env import EXIT_NAMES, BronchoEnv
 from jaxbroncho.env.tasks import concat_tables, target_branches, task_table
 from jaxbroncho.viewer.recording import Recording, RecordingError, env_meta, mismatch
 
@@ -161,9 +162,7 @@ class Session:
         """Take one of the 12 actions (``physics.ACTION_NAMES``) from the state at the
         cursor. ``ValueError`` for anything but an int in [0, 12); ``EpisodeOver``
         once the episode has ended."""
-        if isinstance(action, bool) or not isinstance(action, int | np.integer) or not (
-                0 <= action < NUM_ACTIONS):
-            raise ValueError(f"action must be an int in [0, {NUM_ACTIONS}), got {action!r}")
+        physics.check_action(action)
         with self.lock:
             if self.done:
                 raise EpisodeOver(f"the episode has ended ({self.exit_name}): reset or undo")

@@ -33,8 +33,9 @@ def test_unknown_case_lists_the_known_ones():
 def test_unknown_lobe_and_task():
     with pytest.raises(ValueError, match="lobe"):
         TaskSpec("XYZ", 5)
-    with pytest.raises(ValueError, match="generation"):
-        TaskSpec("LUL", 0)
+    for bad in (0, 2.5, "3", True):  # out of range, a fraction, a string, a bool
+        with pytest.raises(ValueError, match="TaskSpec.generation"):
+            TaskSpec("LUL", bad)
     with pytest.raises(ValueError, match="unknown task"):
         task_spec("UL9x")
     assert task_spec("RML:4:lateral") == TaskSpec("RML", 4, "lateral")

@@ -83,7 +83,7 @@ def test_a_damaged_recording_is_refused(tmp_path):
         "format": dict(meta=np.asarray(json.dumps({**META, "format": "other/2"}))),
         "actions is int64": dict(actions=np.zeros(3, np.int64)),
         "backbone is float32\\[3, 4, 3\\]": dict(backbone=np.zeros((3, 4, 3), np.float32)),
-        "actions outside": dict(actions=np.array([0, 12, 1], np.int32)),
+        "actions=.* must be ints in ": dict(actions=np.array([0, 12, 1], np.int32)),
         "meta lacks task": dict(meta=np.asarray(json.dumps(
             {k: v for k, v in {**META, "format": FORMAT}.items() if k != "task"}))),
         "non-finite": dict(proprio=np.full((3, 9), np.nan, np.float32)),

@@ -43,7 +43,7 @@ def test_undo_restores_the_state_and_stops_at_the_start(session):
 
 @pytest.mark.parametrize("bad", [-1, 12, 1.5, True, "3", None])
 def test_a_bad_action_is_refused_and_changes_nothing(session, bad):
-    with pytest.raises(ValueError, match=r"action must be an int in \[0, 12\)"):
+    with pytest.raises(ValueError, match=r"action=.* must be a scalar int in \[0, 12\)"):
         session.act(bad)
     assert session.cursor == 0 and session.actions == []
 
