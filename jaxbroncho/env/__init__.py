@@ -6,7 +6,7 @@ three into an RL environment and knows nothing of the agents.
 
 # First: Brax is imported once, without its optional-backend notice on stdout.
 from jaxbroncho.env import _quiet_brax  # noqa: F401
-from jaxbroncho.env.bronchoscopy import NUM_ACTIONS, BronchoEnv, EnvState
+from jaxbroncho.env.bronchoscopy import NUM_ACTIONS, BronchoEnv, EnvData, EnvState
 from jaxbroncho.env.config import EXIT_NAMES, RANDOM, EnvConfig
 from jaxbroncho.env.tasks import TaskTable
 
@@ -16,6 +16,7 @@ __all__ = [
     "RANDOM",
     "BronchoEnv",
     "EnvConfig",
+    "EnvData",
     "EnvState",
     "TaskTable",
 ]

@@ -28,7 +28,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from jaxbroncho import physics
-from jaxbroncho.airways import Airway, build_airway, combine_grids
+from jaxbroncho.airways import Airway, SDFGrid, build_airway, combine_grids
 from jaxbroncho.env.config import (
     EXIT_NONE,
     EXIT_NUMERICAL,
@@ -45,7 +45,7 @@ from jaxbroncho.env.reward import (
 )
 from jaxbroncho.env.tasks import TaskTable, concat_tables, target_branches, task_table
 from jaxbroncho.physics.actuation import action_delta, clip_actuation
-from jaxbroncho.render import CameraConfig, render, render_grid_from_sdf
+from jaxbroncho.render import CameraConfig, RenderGrid, render, render_grid_from_sdf
 
 NUM_ACTIONS = physics.NUM_ACTIONS
 SHEATH_ACTIONS = 6  # actions 0..5 drive the sheath, 6..11 the endoscope
@@ -106,6 +106,25 @@ class EnvState:
     restarted: jax.Array
     blocked: jax.Array
     visited: jax.Array
+
+
+@struct.dataclass
+class EnvData:
+    """The fixed data an env's reset and step read, as one pytree (as MJX's
+    ``Model``): ``BronchoEnv.data``, and ``env.replace(data=...)`` for a copy
+    that reads other data of the same structure (a jitted function can take it
+    as an argument, so a moved target or another wall compiles nothing again).
+
+    tasks: ``TaskTable`` (paths, targets, entries; metres).
+    grid: ``airways.SDFGrid``, the signed distance to the wall (m).
+    contact: ``physics.ContactField``, the wall as the contact model reads it.
+    field: ``render.RenderGrid``, the renderer's float16 copy of the SDF.
+    """
+
+    tasks: TaskTable
+    grid: SDFGrid
+    contact: physics.ContactField
+    field: RenderGrid
 
 
 class BronchoEnv(Env):
@@ -195,21 +214,33 @@ class BronchoEnv(Env):
         truncated after ``max_actions`` actions (``EnvConfig.max_actions``, checked)."""
         return self.with_settings(max_actions=max_actions)
 
-    def replace(self, **data) -> BronchoEnv:
+    @property
+    def data(self) -> EnvData:
+        """The fixed data (``EnvData``: tasks, grid, contact, field) as one pytree."""
+        return EnvData(**{k: getattr(self, k) for k in self.DATA})
+
+    def replace(self, data: EnvData | None = None, **parts) -> BronchoEnv:
         """A shallow copy of this env with some of its fixed data replaced.
 
-        ``data``: any of ``tasks`` (a ``TaskTable``), ``grid`` (the SDF grid),
-        ``contact`` (the physics' wall field) and ``field`` (the renderer's),
-        of the same structure as the originals; nothing else is copied or
-        rebuilt. Inside a jitted function that takes, say, the task table as
-        an argument, ``env.replace(tasks=tasks)`` gives an env whose step reads
-        that table, so a moved path or target does not compile the step again.
+        ``data``: a whole ``EnvData`` (``env.data.replace(...)``); ``parts``: any
+        of ``tasks`` (a ``TaskTable``), ``grid`` (the SDF grid), ``contact``
+        (the physics' wall field) and ``field`` (the renderer's), applied after
+        ``data``; all of the same structure as the originals. Nothing else is
+        copied or rebuilt. Inside a jitted function that takes, say, the task
+        table as an argument, ``env.replace(tasks=tasks)`` gives an env whose
+        step reads that table, so a moved path or target does not compile the
+        step again.
         """
-        bad = sorted(set(data) - set(self.DATA))
+        if data is not None:
+            if not isinstance(data, EnvData):
+                raise ValueError(f"BronchoEnv.replace: data must be an EnvData, got "
+                                 f"{type(data).__name__}")
+            parts = {**{k: getattr(data, k) for k in self.DATA}, **parts}
+        bad = sorted(set(parts) - set(self.DATA))
         if bad:
             raise ValueError(f"BronchoEnv.replace: {bad} are not fixed data; "
                              f"replaceable: {self.DATA}")
-        return self._shallow(**data)
+        return self._shallow(**parts)
 
     def _shallow(self, **attrs) -> BronchoEnv:
         """A copy sharing every attribute but ``attrs``, which it sets; nothing rebuilt."""

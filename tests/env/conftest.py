@@ -27,9 +27,10 @@ def env(small_airway_env):
 
 @pytest.fixture(scope="session")
 def short_env(small_airway_env):
-    """The default reset jitter and 3-action episodes, so that episodes end
-    (truncated) within a few steps."""
-    cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=3)
+    """The default reset jitter, a 20% stiffness jitter and 3-action episodes, so
+    that episodes end (truncated) within a few steps."""
+    cfg = EnvConfig(task="LUL:4", image_size=16, n_backbone=8, max_actions=3,
+                    stiffness_jitter=0.2)
     return BronchoEnv(cfg, airway=small_airway_env, robot=ROBOT, camera=CAMERA)
 
 

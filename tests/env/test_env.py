@@ -8,7 +8,7 @@ from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWr
 
 from jaxbroncho import physics
 from jaxbroncho.airways import build_airway
-from jaxbroncho.env import EnvConfig
+from jaxbroncho.env import EnvConfig, EnvData
 from jaxbroncho.env.bronchoscopy import BronchoEnv
 from jaxbroncho.env.config import EXIT_ANGLE, EXIT_NUMERICAL, EXIT_TIME, anatomy_configs
 from jaxbroncho.env.tasks import target_branches
@@ -163,6 +163,18 @@ def test_replace_swaps_fixed_data_only(env):
     assert copy.contact is env.contact and copy.field is env.field and copy.model is env.model
     with pytest.raises(ValueError, match=r"\['model'\] are not fixed data"):
         env.replace(model=env.model)
+    # The four as one pytree (EnvData), swapped whole, or traced as one argument.
+    data = env.data
+    assert isinstance(data, EnvData) and all(getattr(data, k) is getattr(env, k) for k in env.DATA)
+    assert len(jax.tree_util.tree_leaves(data)) == sum(
+        len(jax.tree_util.tree_leaves(getattr(env, k))) for k in env.DATA)
+    via = env.replace(data=data.replace(tasks=moved))
+    assert via.tasks is moved and via.grid is env.grid and via.field is env.field
+    with pytest.raises(ValueError, match="data must be an EnvData"):
+        env.replace(data={"tasks": moved})
+    s0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    s1 = jax.eval_shape(lambda d, s: env.replace(data=d).step(s, jnp.int32(0)), data, s0)
+    assert jax.tree_util.tree_structure(s1) == jax.tree_util.tree_structure(s0)
 
 
 def test_reset_without_jitter_is_one_fixed_start(env, jitted):
@@ -210,6 +222,15 @@ def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
     assert float(out.info["truncation"]) == 1.0
     assert float(out.reward) == 0.0  # no fault of the policy: no reward, no penalty
     assert np.all(np.isfinite(np.asarray(out.obs["proprio"])))
+    # On the last step, with the angle exit holding too (branch 3, as in
+    # test_terminal_exit_on_the_last_step_is_a_termination), the numerical exit
+    # still wins: a truncation with no reward and no break penalty.
+    both = broken.replace(pipeline_state=broken.pipeline_state.replace(
+        k=jnp.int32(3), steps=jnp.int32(env.config.max_actions - 1)))
+    out = step(both, jnp.int32(0))
+    assert int(out.pipeline_state.reason) == EXIT_NUMERICAL
+    assert float(out.info["truncation"]) == 1.0 and float(out.reward) == 0.0
+    assert float(out.info["terms"]["r_b"]) == env.config.break_penalty  # the exit it beat
 
 
 @pytest.fixture(scope="module")
@@ -455,33 +476,63 @@ def test_bad_config_values():
             EnvConfig(**kw)
 
 
-def test_gymnasium_adapter(env):
+def test_gymnasium_adapter(env, jitted, first_state):
+    """The Gymnasium adapter over ``ResampleAutoReset``, with the reset jitters on
+    so that a replayed start could be told from a fresh draw."""
     from jaxbroncho.env.gym import BronchoVectorEnv
 
-    venv = BronchoVectorEnv(env, num_envs=2, seed=0)
+    jit_env = env.with_settings(insertion_jitter=3e-3, bend_jitter=0.05, stiffness_jitter=0.1)
+    venv = BronchoVectorEnv(jit_env, num_envs=2, seed=0)
     with pytest.raises(RuntimeError, match="reset"):
         venv.step(np.array([0, 0]))
+    other, _ = venv.reset(seed=1)
     obs, _ = venv.reset(seed=0)
     again, _ = venv.reset(seed=0)
     np.testing.assert_array_equal(obs["proprio"], again["proprio"])  # reset(seed) repeats
+    assert not np.allclose(obs["actuation"], other["actuation"])  # another seed, other draws
+    assert not np.allclose(obs["actuation"][0], obs["actuation"][1])
     assert venv.single_observation_space["frames"].contains(obs["frames"][0])
     assert venv.single_observation_space["action_mask"].contains(obs["action_mask"][0])
     assert venv.single_observation_space["actuation"].contains(obs["actuation"][0])
-    # Env 0 one action before the limit: this step truncates it, and (same-step
-    # auto-reset) returns its next episode's first observation, with the finished
-    # episode's last one and metrics in infos.
+    # Env 0 one action before the limit: this step truncates it. Env 1 held to the
+    # LUL path's branch 3 (2.2 rad from the trachea, as in
+    # test_terminal_exit_on_the_last_step_is_a_termination): the angle exit
+    # terminates it. Same-step auto-reset: both return their next episode's first
+    # observation, with the finished episodes' last ones and metrics in infos.
     st = venv._state
-    venv._state = st.replace(pipeline_state=st.pipeline_state.replace(
-        steps=st.pipeline_state.steps.at[0].set(env.config.max_actions - 1)))
-    obs, rew, term, trunc, infos = venv.step(np.array([0, 6]))
+    ps = st.pipeline_state
+    venv._state = st.replace(pipeline_state=ps.replace(
+        steps=ps.steps.at[0].set(env.config.max_actions - 1), k=ps.k.at[1].set(3)))
+    before = venv._state
+    obs, rew, term, trunc, infos = venv.step(np.array([0, 0]))
     assert obs["proprio"].shape == (2, 24) and rew.shape == (2,)
     assert term.dtype == bool and trunc.dtype == bool
-    assert trunc.tolist() == [True, False] and term.tolist() == [False, False]
-    assert infos["_final_obs"].tolist() == [True, False]
-    assert infos["metrics"]["episode/actions"][0] == env.config.max_actions
+    assert trunc.tolist() == [True, False] and term.tolist() == [False, True]
+    assert infos["_final_obs"].tolist() == [True, True]
+    assert infos["metrics"]["episode/actions"].tolist() == [env.config.max_actions, 1]
     fresh, last = obs["frames"][0], infos["final_obs"]["frames"][0]
     np.testing.assert_array_equal(fresh[0], fresh[2])  # a reset repeats its first frame
     assert not np.array_equal(last[1], last[2])  # the finished episode had moved
+    # A fresh draw, not a replay of the first start (the reset key is split on).
+    act0 = np.asarray(jit_env.model.act_init)
+    for i in (0, 1):
+        assert not np.allclose(obs["actuation"][i], again["actuation"][i])
+        assert np.all(np.abs(obs["actuation"][i] - act0)[[1, 2, 4, 5]] <= 0.05 + 1e-6)
+    # The finished episode's last observation and metrics are those of a plain step
+    # of env 0's state (the unwrapped env, one robot: another program, so to rounding).
+    plain = first_state.replace(
+        pipeline_state=jax.tree.map(lambda x: x[0], before.pipeline_state),
+        obs=jax.tree.map(lambda x: x[0], before.obs),
+        metrics=jax.tree.map(lambda x: x[0], before.metrics),
+        info={k: jax.tree.map(lambda x: x[0], before.info[k]) for k in first_state.info})
+    ref = jitted[1](plain, jnp.int32(0))
+    np.testing.assert_allclose(infos["final_obs"]["proprio"][0], np.asarray(ref.obs["proprio"]),
+                               atol=1e-4)
+    np.testing.assert_allclose(infos["final_obs"]["frames"][0],
+                               np.asarray(ref.obs["pixels/frames"]), atol=2e-2)
+    for k, v in ref.metrics.items():
+        np.testing.assert_allclose(infos["metrics"][k][0], np.asarray(v), rtol=1e-3, atol=1e-4,
+                                   err_msg=k)
     with pytest.raises(ValueError, match="actions"):
         venv.step(np.array([0, 12]))
 

@@ -58,8 +58,10 @@ def rollout(short_env):
 
 @TIMEOUT
 def test_reset_jitters_the_start(short_env, rollout):
-    """Resets with different keys start at different insertions and bends,
-    within the jitter's bounds (the zero-jitter case is in test_env.py)."""
+    """Resets with different keys start at different insertions, bends and
+    stiffness factors, within the jitters' bounds (the zero-jitter case is in
+    test_env.py; the factors' effect on the step in
+    test_stiffness_factors_reach_the_step_by_hand)."""
     start = rollout[0]
     robot = jax.tree.map(np.asarray, start.pipeline_state.robot)
     cfg = short_env.config
@@ -70,6 +72,11 @@ def test_reset_jitters_the_start(short_env, rollout):
     assert np.all(np.abs(delta[:, [1, 2, 4, 5]]) <= cfg.bend_jitter + 1e-7)
     np.testing.assert_array_equal(delta[:, 3], 0.0)  # the extension is not jittered
     assert len(np.unique(delta[:, 0])) == BATCH and len(np.unique(delta[:, 1])) == BATCH
+    # stiffness_jitter j: each tube's factor uniform in [1 - j, 1 + j], drawn apart.
+    f = np.asarray(start.pipeline_state.stiffness)
+    j = cfg.stiffness_jitter
+    assert j == 0.2 and f.shape == (BATCH, 2)
+    assert np.all(np.abs(f - 1.0) <= j + 1e-6) and len(np.unique(f)) == 2 * BATCH
     tips = robot.nodes[:, -1]
     gaps = np.linalg.norm(tips[:, None] - tips[None], axis=-1)[np.triu_indices(BATCH, 1)]
     assert gaps.min() > 1e-5
