@@ -99,7 +99,9 @@ def main(argv=None) -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     cfg = dataclasses.replace(CameraConfig(), width=args.res, height=args.res, steps=args.steps)
-    out = bench_render(args.batch, cfg, fast=not args.slow)
+    from jaxbroncho.bench import check_report
+
+    out = check_report("render", bench_render(args.batch, cfg, fast=not args.slow))
     if args.json:
         print(json.dumps(out))
     else:

@@ -65,6 +65,11 @@ def bench_viewer(env, actions: int = 200, seed: int = 0, progress: bool = True,
     ms = 1e3 * np.asarray(press)
     return {
         "what": "viewer",
+        # The bench contract (jaxbroncho.bench.CONTRACT): one key press at a time,
+        # its median round trip as the time and its inverse as the rate.
+        "batch": 1,
+        "seconds": float(np.median(ms)) / 1e3,
+        "per_s": 1e3 / float(np.median(ms)),
         "case": env.airway.config.name,
         "max_generation": int(env.airway.config.max_generation),
         "image_size": int(env.camera.height),
@@ -120,6 +125,9 @@ def main(argv=None) -> None:
     wall = surface_mesh(airway, 4, progress=not quiet)  # before the env, as the viewer does
     out = bench_viewer(BronchoEnv(cfg, airway=airway, progress=not quiet), args.actions,
                        args.seed, progress=not quiet, wall=wall)
+    from jaxbroncho.bench import check_report
+
+    out = check_report("viewer", out)
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
     sys.stdout.flush()
 

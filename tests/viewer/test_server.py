@@ -170,3 +170,19 @@ def test_the_command_serves_until_interrupted(monkeypatch, capsys, viewer_env, s
     monkeypatch.setattr(cli.time, "sleep", interrupt)
     cli.main(["--task", "LUL:4", "--port", "0", "--recording", str(rec_path)])
     assert served == {"status": 200}
+
+
+def test_the_viewer_bench_reports_in_the_bench_contract(viewer_env, small_airway):
+    """A real (3-action) run of the viewer bench: its report keeps the contract every
+    bench keeps (``jaxbroncho.bench.check_report``), with rates that agree with its own
+    latencies. The session's programs are the shared session's (the persistent cache)."""
+    from jaxbroncho.bench import check_report
+    from jaxbroncho.viewer.app import surface_mesh
+    from jaxbroncho.viewer.bench import bench_viewer
+
+    out = check_report("viewer", bench_viewer(viewer_env, actions=3, progress=False,
+                                              wall=surface_mesh(small_airway, 4, progress=False)))
+    assert out["actions"] == 3 and out["batch"] == 1
+    assert out["seconds"] == pytest.approx(out["p50_ms"] / 1e3, rel=1e-2)
+    assert out["per_s"] == pytest.approx(1 / out["seconds"], rel=1e-6)
+    assert 0 < out["step_ms"] and out["p50_ms"] <= out["max_ms"]
