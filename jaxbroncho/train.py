@@ -104,6 +104,15 @@ def parse(argv=None):
                     help="stop after this many PPO updates in this process (resume later)")
     ap.add_argument("--out", default=None, help="video of evaluation trial 0 (.gif or .mp4)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
+    dist = ap.add_argument_group(
+        "several hosts", "stage III splits its env batch over every device JAX sees; these "
+        "join a multi-host run first (jax.distributed.initialize; README)")
+    dist.add_argument("--distributed", action="store_true",
+                      help="join, with what JAX reads from the cluster (SLURM, Open MPI)")
+    dist.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                      help="process 0's address (implies --distributed)")
+    dist.add_argument("--num-processes", type=int, default=None)
+    dist.add_argument("--process-id", type=int, default=None)
     ap.add_argument("--no-progress", action="store_true",
                     help="no progress bars (they go to stderr, the JSON to stdout)")
     return ap.parse_args(argv)
@@ -197,6 +206,18 @@ def run(args) -> dict:
         raise SystemExit(f"train: --max-updates {args.max_updates}: use at least 1")
     if args.out and not args.out.lower().endswith((".gif", ".mp4")):
         raise SystemExit(f"train: --out {args.out!r}: use a .gif or .mp4 file")
+    import jax
+
+    from jaxbroncho.agents import sharding
+
+    if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
+        sharding.initialize(args.coordinator, args.num_processes, args.process_id)
+    c = cfg.ppo
+    try:  # the env batch must split over the devices (several only where JAX sees them)
+        sharding.check_batch(c.num_envs, c.num_envs * c.rollout_steps // c.minibatches,
+                             len(jax.devices()))
+    except ValueError as err:
+        raise SystemExit(f"train: {err}") from None
     logdir = Path(args.logdir or f"runs/{cfg.task.lower().replace(':', '_')}-{cfg.preset}")
     if args.resume:
         from jaxbroncho.agents.checkpoint import saved_config

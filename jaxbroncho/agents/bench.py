@@ -31,8 +31,8 @@ def bench_train(batch: int, updates: int = 3, task: str = "UL5", config: str = "
     ts = run.init_train_state(params, norm)
     from jaxbroncho.agents.ppo import make_optimizer, make_update
 
-    update = jax.jit(make_update(run.agent, run.wrapper(), cfg.ppo,
-                                 make_optimizer(cfg.ppo, params)))
+    update, ts = run.compiled_update(lambda: make_update(
+        run.agent, run.wrapper(), cfg.ppo, make_optimizer(cfg.ppo, params)), ts)
     t = time.perf_counter()
     ts, m = jax.block_until_ready(update(ts))
     compile_s = time.perf_counter() - t

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbroncho.agents import checkpoint as ckpt
-from jaxbroncho.agents import pretrain
+from jaxbroncho.agents import pretrain, sharding
 from jaxbroncho.agents.config import TrainConfig
 from jaxbroncho.agents.data import Dataset, Normaliser, collect
 from jaxbroncho.agents.networks import Agent
@@ -96,7 +96,7 @@ def _committed(ts: TrainState) -> TrainState:
     sharding, and made the second update compile the whole program again (tiny
     preset: 199 s, then 164 s); every caller of the update (training, the bench)
     starts from ``init_train_state``."""
-    return jax.device_put(ts, jax.devices()[0])
+    return jax.device_put(ts, jax.local_devices()[0])
 
 
 def _all_finite(tree) -> bool:
@@ -105,19 +105,23 @@ def _all_finite(tree) -> bool:
 
 
 class Logger:
-    """Scalars to ``metrics.csv`` and TensorBoard event files under ``logdir``."""
+    """Scalars to ``metrics.csv`` and TensorBoard event files under ``logdir``
+    (by process 0 alone in a multi-host run: the others' metrics are the same)."""
 
     def __init__(self, logdir: Path, resume: bool):
         from tensorboardX import SummaryWriter
 
         self.path = logdir / "metrics.csv"
-        self.writer = SummaryWriter(str(logdir))
+        self.active = jax.process_index() == 0
+        self.writer = SummaryWriter(str(logdir)) if self.active else None
         self.fields: list[str] | None = None
         if resume and self.path.exists():
             with self.path.open() as f:
                 self.fields = next(csv.reader(f), None)
 
     def log(self, row: dict) -> None:
+        if not self.active:
+            return
         step = int(row["env_steps"])
         for k, v in row.items():
             if k not in ("update", "env_steps") and v is not None and math.isfinite(v):
@@ -131,7 +135,8 @@ class Logger:
                                     for k in self.fields])
 
     def close(self) -> None:
-        self.writer.close()
+        if self.writer is not None:
+            self.writer.close()
 
 
 def plot_curves(csv_path: Path, out: Path, title: str) -> None:
@@ -178,6 +183,12 @@ class Run:
     def __init__(self, cfg: TrainConfig, logdir: str | Path, progress: bool = True,
                  airway=None):
         self.cfg, self.logdir, self.progress = cfg, Path(logdir), progress
+        c = cfg.ppo
+        # Stage III's env batch is split over every device (``sharding``): checked
+        # before anything is built.
+        self.devices = len(jax.devices())
+        sharding.check_batch(c.num_envs, c.num_envs * c.rollout_steps // c.minibatches,
+                             self.devices)
         self.logdir.mkdir(parents=True, exist_ok=True)
         self.env = make_env(cfg, airway, progress)
         self.agent = make_agent(cfg)
@@ -205,6 +216,18 @@ class Run:
         if name not in self._compiled:
             self._compiled[name] = jax.jit(make())
         return self._compiled[name]
+
+    def compiled_update(self, make, ts: TrainState):
+        """``(update, ts)``: the PPO update ``make()`` (``ppo.make_update``) jitted
+        once per run, and ``ts`` placed for it: on one device as it is; on several,
+        the env batch split over them (``sharding.shard_update``)."""
+        if self.devices == 1:
+            return self._jit("update", make), ts
+        if "update" not in self._compiled:
+            self._compiled["update"] = sharding.shard_update(make(), ts, self.cfg.ppo.num_envs)[0]
+        shardings = sharding.train_state_shardings(ts, sharding.batch_mesh(),
+                                                   self.cfg.ppo.num_envs)
+        return self._compiled["update"], jax.device_put(ts, shardings)
 
     # -- stages I and II -------------------------------------------------------
     def dataset(self) -> Dataset:
@@ -400,9 +423,9 @@ class Run:
         ts = self.init_train_state(params, norm)
         if resuming:
             ts = _committed(ckpt.restore(mgr, mgr.latest_step(), ts))
-        update = self._jit("update", lambda: make_update(
+        update, ts = self.compiled_update(lambda: make_update(
             self.agent, self.wrapper(), c, make_optimizer(c, params), self.restart_sources(),
-            demo_data))
+            demo_data), ts)
         logger = Logger(self.logdir, resume)
         total = c.updates
         start = int(ts.update)
