@@ -518,6 +518,13 @@ def test_gymnasium_adapter(env, jitted, first_state):
     for i in (0, 1):
         assert not np.allclose(obs["actuation"][i], again["actuation"][i])
         assert np.all(np.abs(obs["actuation"][i] - act0)[[1, 2, 4, 5]] <= 0.05 + 1e-6)
+    after = venv._state
+    # Truncated again at once: the next auto-reset draws again (a key that was not
+    # advanced would give env 0 the same start twice).
+    venv._state = after.replace(pipeline_state=after.pipeline_state.replace(
+        steps=after.pipeline_state.steps.at[0].set(env.config.max_actions - 1)))
+    nxt, _, _, trunc2, _ = venv.step(np.array([0, 0]))
+    assert trunc2[0] and not np.allclose(nxt["actuation"][0], obs["actuation"][0])
     # The finished episode's last observation and metrics are those of a plain step
     # of env 0's state (the unwrapped env, one robot: another program, so to rounding).
     plain = first_state.replace(
