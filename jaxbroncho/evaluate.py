@@ -72,6 +72,9 @@ def main(argv=None) -> None:
                          "the policy's logits are unchanged, only masked; default: the run's)")
     ap.add_argument("--greedy-only", action="store_true", help="skip the sampled policy")
     ap.add_argument("--out", default=None, help="video of greedy trial 0 (.gif or .mp4)")
+    ap.add_argument("--track", default=None, metavar="NPZ",
+                    help="greedy trial 0's tip positions and the task's reference path "
+                         "(.npz; scripts/fig5_trajectories.py plots them)")
     ap.add_argument("--json", action="store_true", help="one JSON object on the last line")
     ap.add_argument("--no-progress", action="store_true",
                     help="no progress bars (they go to stderr, the JSON to stdout)")
@@ -83,6 +86,8 @@ def main(argv=None) -> None:
         raise SystemExit(f"evaluate: --seeds {args.seeds}: use at least 1")
     if args.out and not args.out.lower().endswith((".gif", ".mp4")):
         raise SystemExit(f"evaluate: --out {args.out!r}: use a .gif or .mp4 file")
+    if args.track and not args.track.lower().endswith(".npz"):
+        raise SystemExit(f"evaluate: --track {args.track!r}: use a .npz file")
     if args.method in ("agent", "dqnn") and args.run is None:
         raise SystemExit(f"evaluate: --method {args.method} needs a run folder"
                          if args.method == "dqnn" else
@@ -92,6 +97,26 @@ def main(argv=None) -> None:
     out = run_agent(args) if args.method == "agent" else run_baseline(args)
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out) if args.json else json.dumps(out, indent=1))
+
+
+def save_track(env, trace, metrics: dict, path: str) -> str:
+    """Write trial 0's ``trace`` (``run_episodes``' record) as ``path`` (.npz): ``tips``
+    (actions, 3) m, the tip before each of the episode's actions (from the reset on;
+    the last one is a step short of the end); ``lines`` (K, P, 3) m,
+    the task's reference path branches; ``target`` (3,) m; ``success`` and ``exit``
+    (the exit name) of that trial. Returns ``path``."""
+    from jaxbroncho.env.config import EXIT_NAMES
+
+    row = int(trace[0][3]) if trace else 0
+    t = env.tasks
+    num = int(t.num[row])
+    n = max(1, int(metrics["episode/actions"][0]))  # the trace runs on after its end
+    np.savez_compressed(
+        path, tips=np.stack([np.asarray(tr[0]) for tr in trace[:n]]),
+        lines=np.asarray(t.lines[row, :num]), target=np.asarray(t.target[row]),
+        success=bool(metrics["episode/success"][0] > 0),
+        exit=EXIT_NAMES[int(metrics["episode/exit_reason"][0])])
+    return path
 
 
 def run_baseline(args) -> dict:
@@ -113,13 +138,16 @@ def run_baseline(args) -> dict:
         seed = args.seed + i
         log = np.full((args.trials, env.config.max_actions), -1, np.int32)
         state, tr = run_episodes(env, step, reset(reset_keys(seed, args.trials)),
-                                 jax.random.PRNGKey(seed), log, record=bool(args.out) and i == 0,
+                                 jax.random.PRNGKey(seed), log,
+                                 record=bool(args.out or args.track) and i == 0,
                                  progress=progress, desc=f"{args.method} seed {seed}")
         m = {k: np.array(v) for k, v in state.metrics.items()}
         summaries.append(summarise(m))
         metrics.append(m)
         trace = trace or tr
     out = {"method": args.method, "case": case, "task": task, **pooled(summaries, metrics)}
+    if args.track:
+        out["track"] = save_track(env, trace, metrics[0], args.track)
     if args.out:
         from jaxbroncho.env.video import write_video
 
@@ -192,7 +220,8 @@ def run_agent(args) -> dict:
 
     def over_seeds(greedy: bool):
         runs = [evaluate(params, norm, args.trials, greedy, args.seed + i,
-                         record=greedy and bool(args.out) and i == 0, progress=progress)
+                         record=greedy and bool(args.out or args.track) and i == 0,
+                         progress=progress)
                 for i in range(args.seeds)]
         return [r[0] for r in runs], [r[1] for r in runs], runs[0][2]
 
@@ -205,6 +234,8 @@ def run_agent(args) -> dict:
         sampled = pooled(*over_seeds(False)[:2])
         out["eval_success_rate_sampled"] = sampled["sr"] / 100.0
         out["eval_sampled"] = sampled
+    if args.track:
+        out["track"] = save_track(run.env, trace, mets[0], args.track)
     if args.out:
         from jaxbroncho.env.video import write_video
 

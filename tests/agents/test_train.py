@@ -82,12 +82,23 @@ def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
     assert (tmp_path / "split" / "learning_curve.png").stat().st_size > 0
 
 
-def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run):
+def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run, tmp_path):
     params, norm, _ = pretrained
     evaluate = Evaluator(tiny_run.env, tiny_run.agent)
     s1, m1, _ = evaluate(params, norm, 3, greedy=True, progress=False)
-    s2, _, _ = evaluate(params, norm, 3, greedy=True, progress=False)
+    s2, m2, trace = evaluate(params, norm, 3, greedy=True, progress=False, record=True)
     assert s1 == s2, "greedy evaluation is deterministic"
+    # evaluate --track: trial 0's tip before each of its actions, and its task's path.
+    from jaxbroncho.evaluate import save_track
+
+    track = np.load(save_track(tiny_run.env, trace, m2, str(tmp_path / "track.npz")))
+    n = int(m2["episode/actions"][0])
+    assert track["tips"].shape == (n, 3)
+    np.testing.assert_array_equal(track["tips"], np.stack([t[0] for t in trace[:n]]))
+    t = tiny_run.env.tasks
+    assert track["lines"].shape == (int(t.num[0]),) + t.lines.shape[2:]
+    assert bool(track["success"]) == bool(m2["episode/success"][0] > 0)
+    assert str(track["exit"]) in s2["exits"]
     s3, m3, _ = evaluate(params, norm, 3, greedy=False, progress=False)
     assert s3["trials"] == 3 and sum(s3["exits"].values()) == 3
     # Greedy and sampled share one compiled step (each compile is minutes at

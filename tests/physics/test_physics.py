@@ -201,9 +201,10 @@ def test_contact_around_bend(bent):
 def test_vmap_and_warm_start(tube):
     model = make_model(TINY)
     s0 = jax.jit(init_state)(model, tube, ENTRY, DOWN)
-    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), s0)
+    # 8 robots: test_batched_search_agrees_with_plain_vmap steps the same program.
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), s0)
     f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
-    out = f(model, tube, batch, jnp.asarray([0, 2, 6, 10]), ENTRY, DOWN)
+    out = f(model, tube, batch, jnp.asarray([0, 2, 6, 10, 1, 3, 7, 11]), ENTRY, DOWN)
     single = jax.jit(step)(model, tube, s0, 2, ENTRY, DOWN)
     np.testing.assert_allclose(np.asarray(out.nodes[1]), np.asarray(single.nodes), atol=1e-6)
     # Re-solving an equilibrium from itself takes no Newton iteration.
@@ -370,14 +371,16 @@ def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
     """
     from jaxbroncho.physics import rod, solver
 
-    monkeypatch.setattr(solver, "_COMPACT_MIN_BATCH", 8)  # compact this small batch too
     model = make_model(TINY)
     s0 = jax.jit(init_state)(model, tube, ENTRY, DOWN)
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), s0)
+    # The plain batched step (below _COMPACT_MIN_BATCH): test_vmap_and_warm_start's
+    # program, which the persistent cache then serves.
     f = jax.jit(jax.vmap(step, in_axes=(None, None, 0, 0, None, None)))
     acts = validate.random_actions(jax.random.PRNGKey(3), (30, 8), p_insert=0.6)
     for a in acts[:24]:
         batch = f(model, tube, batch, a, ENTRY, DOWN)
+    monkeypatch.setattr(solver, "_COMPACT_MIN_BATCH", 8)  # compact this small batch too
     batch = jax.vmap(apply_action, in_axes=(None, 0, 0))(model, batch, acts[24])
     args = (tube, batch, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
     axes = (None, 0, None, None, None)
