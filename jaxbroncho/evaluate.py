@@ -102,7 +102,7 @@ def main(argv=None) -> None:
 def save_track(env, trace, metrics: dict, path: str) -> str:
     """Write trial 0's ``trace`` (``run_episodes``' record) as ``path`` (.npz): ``tips``
     (actions, 3) m, the tip before each of the episode's actions (from the reset on;
-    the last one is a step short of the end); ``lines`` (K, P, 3) m,
+    the last one is a step short of the end); ``task`` (its name); ``lines`` (K, P, 3) m,
     the task's reference path branches; ``target`` (3,) m; ``success`` and ``exit``
     (the exit name) of that trial. Returns ``path``."""
     from jaxbroncho.env.config import EXIT_NAMES
@@ -114,6 +114,7 @@ def save_track(env, trace, metrics: dict, path: str) -> str:
     np.savez_compressed(
         path, tips=np.stack([np.asarray(tr[0]) for tr in trace[:n]]),
         lines=np.asarray(t.lines[row, :num]), target=np.asarray(t.target[row]),
+        task=env.config.task,
         success=bool(metrics["episode/success"][0] > 0),
         exit=EXIT_NAMES[int(metrics["episode/exit_reason"][0])])
     return path

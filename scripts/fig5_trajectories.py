@@ -5,8 +5,8 @@
 For each trained run (its task is read from its checkpoint) this evaluates greedy
 trial 0 of the agent (``python -m jaxbroncho.evaluate RUN --trials 1 --track``) and
 of AEA on the same task and reset seed (``--method aea``), each in its own process,
-and draws both tip tracks over the task's reference path in two views (front x-z,
-side y-z), one column per task. Writes ``--out`` (default
+and draws both tip tracks over the task's reference path (front view, x-z), one
+panel per task. Writes ``--out`` (default
 docs/results/fig5_trajectories.png) and the tracks beside it (``--work``).
 """
 
@@ -36,6 +36,8 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=1000, help="the reset seed of both")
     ap.add_argument("--out", default="docs/results/fig5_trajectories.png")
     ap.add_argument("--work", default="runs/fig5", help="folder for the tracks (.npz)")
+    ap.add_argument("--replot", action="store_true",
+                    help="draw the tracks already in --work again, evaluating nothing")
     args = ap.parse_args(argv)
     for r in args.runs:
         if not (Path(r) / "checkpoints").is_dir():
@@ -45,6 +47,10 @@ def main(argv=None) -> None:
     panels = []
     for r in args.runs:
         name = Path(r).name
+        if args.replot:
+            agent, aea = (np.load(work / f"{name}-{m}.npz") for m in ("agent", "aea"))
+            panels.append((str(agent["task"]) if "task" in agent else name, agent, aea))
+            continue
         agent = evaluate([r, "--seed", str(args.seed), "--track", str(work / f"{name}-agent.npz")])
         task = agent["task"]
         aea = evaluate(["--method", "aea", "--task", task, "--case", agent["case"], "--seed",
@@ -53,31 +59,34 @@ def main(argv=None) -> None:
         print(f"{task}: agent {panels[-1][1]['exit']}, AEA {panels[-1][2]['exit']}",
               file=sys.stderr)
 
+    plot(panels, args.out)
+    print(args.out)
+
+
+def plot(panels, out: str) -> None:
+    """One front view (x-z) per task: the centreline, both tracks, the target."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 8), squeeze=False,
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 5.2), squeeze=False,
                              layout="constrained")
     for col, (task, agent, aea) in enumerate(panels):
-        for row, (i, j, view) in enumerate(((0, 2, "front: x-z"), (1, 2, "side: y-z"))):
-            ax = axes[row, col]
-            for k, line in enumerate(agent["lines"] * 1e3):
-                ax.plot(line[:, i], line[:, j], color="0.6", lw=4, alpha=0.6,
-                        label="centreline" if k == 0 else None)
-            for track, label, color in ((agent, "BronchoCopilot", "C0"), (aea, "AEA", "C3")):
-                tips = track["tips"] * 1e3
-                ax.plot(tips[:, i], tips[:, j], color=color, lw=1.5,
-                        label=f"{label} ({track['exit']})")
-            tgt = agent["target"] * 1e3
-            ax.plot(tgt[i], tgt[j], "k*", ms=12, label="target")
-            ax.set(title=f"{task}, {view}", xlabel="xyz"[i] + " [mm]",
-                   ylabel="xyz"[j] + " [mm]", aspect="equal")
-            ax.legend(fontsize=7)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    print(args.out)
+        ax = axes[0, col]
+        for k, line in enumerate(agent["lines"] * 1e3):
+            ax.plot(line[:, 0], line[:, 2], color="0.6", lw=5, alpha=0.5,
+                    label="reference centreline" if k == 0 else None)
+        for track, label, color in ((agent, "BronchoCopilot", "C0"), (aea, "AEA", "C3")):
+            tips = track["tips"] * 1e3
+            ax.plot(tips[:, 0], tips[:, 2], color=color, lw=1.5,
+                    label=f"{label}: {track['exit']}")
+        tgt = agent["target"] * 1e3
+        ax.plot(tgt[0], tgt[2], "k*", ms=12, label="target")
+        ax.set(title=f"{task} (front view)", xlabel="x [mm]", ylabel="z [mm]", aspect="equal")
+        ax.legend(fontsize=8, loc="upper center")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
 
 
 if __name__ == "__main__":

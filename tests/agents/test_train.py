@@ -98,7 +98,7 @@ def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run, tmp_path):
     t = tiny_run.env.tasks
     assert track["lines"].shape == (int(t.num[0]),) + t.lines.shape[2:]
     assert bool(track["success"]) == bool(m2["episode/success"][0] > 0)
-    assert str(track["exit"]) in s2["exits"]
+    assert str(track["exit"]) in s2["exits"] and str(track["task"]) == tiny_run.cfg.task
     s3, m3, _ = evaluate(params, norm, 3, greedy=False, progress=False)
     assert s3["trials"] == 3 and sum(s3["exits"].values()) == 3
     # Greedy and sampled share one compiled step (each compile is minutes at
