@@ -106,6 +106,8 @@ class SysIdResult:
         row of ``moduli_history``.
       rms_error: (S,) float, m: the root mean square node error there.
       converged: (S,) bool: every solve of that step met the tolerance.
+      grad: (S, 2) float: the loss's gradient with respect to u = ln(E / guess)
+        there (reverse mode through the implicit solves), what Adam stepped on.
     """
 
     moduli: jax.Array
@@ -113,6 +115,7 @@ class SysIdResult:
     loss: jax.Array
     rms_error: jax.Array
     converged: jax.Array
+    grad: jax.Array
 
 
 def _check_batch(model: RobotModel, entry, entry_dir, actuations, tip_forces) -> int:
@@ -248,13 +251,13 @@ def identify_moduli(model: RobotModel, config: RobotConfig, grid: SDFGrid | Cont
         u, opt_state, starts = carry
         (value, (states, mse)), grad = jax.value_and_grad(loss, has_aux=True)(u, starts)
         updates, opt_state = opt.update(grad, opt_state, u)
-        row = (guess * jnp.exp(u), value, jnp.sqrt(mse), jnp.all(states.converged))
+        row = (guess * jnp.exp(u), value, jnp.sqrt(mse), jnp.all(states.converged), grad)
         return (optax.apply_updates(u, updates), opt_state, states), row
 
     u0 = jnp.zeros(2, dt)
     if starts is None:
         starts = _unloaded(model, config, grid, entry, entry_dir, guess, actuations)
-    (u, _, _), (history, losses, rms, converged) = jax.lax.scan(
+    (u, _, _), (history, losses, rms, converged, grads) = jax.lax.scan(
         step, (u0, opt.init(u0), starts), None, length=settings.steps)
     return SysIdResult(moduli=guess * jnp.exp(u), moduli_history=history, loss=losses,
-                       rms_error=rms, converged=converged)
+                       rms_error=rms, converged=converged, grad=grads)

@@ -170,13 +170,21 @@ def sysid_case(sim):
         _, jac_free = observe(m, 0.0)
         guess = sim["truth"] * np.asarray([1.3, 0.7])
         guess_model = _moduli_model(sim, guess)
+        at_guess, jac_guess = observe(guess_model, 1.0)
         starts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[
             _at_rest(sim, guess_model, a) for a in acts])
         fit = jax.jit(identify_moduli, static_argnames=("config", "settings"))
         res = fit(m, CFG, free, entry, down, acts, loads, jnp.asarray(observed, DT),
                   jnp.asarray(guess, DT), SETTINGS, starts)
         jax.block_until_ready(res)
-        return dict(res=jax.tree_util.tree_map(np.asarray, res), guess=guess,
+        # The first step's gradient by hand from the forward-mode Jacobians (which
+        # test_sensitivity_matches_finite_differences checks against central
+        # differences): loss = mean over actuations and nodes of |r|^2 / L^2, so
+        # dloss/du_i = 2 mean(r . dnodes/dln E_i) / L^2.
+        r = at_guess - observed
+        grad0 = 2 * np.einsum("knx,knxi->i", r, jac_guess) / (r.shape[0] * r.shape[1]) \
+            / SETTINGS.length_scale ** 2
+        return dict(res=jax.tree_util.tree_map(np.asarray, res), guess=guess, grad0=grad0,
                     sv_loaded=np.asarray(identifiability(jac_loaded)),
                     sv_free=np.asarray(identifiability(jac_free)), seconds=time.time() - t0)
 
@@ -199,6 +207,9 @@ def test_identify_moduli_recovers_both_from_30_percent_off(sysid_case):
           f"rms {res.rms_error[0] * 1e3:.3g} -> {res.rms_error[-1] * 1e3:.3g} mm "
           f"({sysid_case['seconds']:.1f} s)")
     np.testing.assert_allclose(res.moduli_history[0], sysid_case["guess"], rtol=1e-12)
+    # The reverse-mode gradient Adam steps on, against the forward-mode one.
+    assert np.all(np.abs(sysid_case["grad0"]) > 0)
+    np.testing.assert_allclose(res.grad[0], sysid_case["grad0"], rtol=1e-5)
     assert bool(np.all(res.converged))
     assert np.all(np.abs(rel) < 0.05), rel
     assert res.loss[-1] < 1e-3 * res.loss[0]
