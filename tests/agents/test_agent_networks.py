@@ -60,8 +60,9 @@ def test_shapes_every_variant(fusion, modality):
     data = synthetic(cfg, n=6)
     logits, value = jax.jit(agent.apply)(params, data.frames, data.proprio)
     assert logits.shape == (6, NUM_ACTIONS) and value.shape == (6,)
-    state = jax.jit(lambda q, f, p: agent.apply(q, f, p, method=lambda m, f, p: m.encoder(f, p)))(
-        params, data.frames, data.proprio)
+    # The fused state's shape (traced, not compiled: its values are the logits' inputs).
+    state = jax.eval_shape(lambda q, f, p: agent.apply(
+        q, f, p, method=lambda m, f, p: m.encoder(f, p)), params, data.frames, data.proprio)
     assert state.shape == (6, cfg.encoder.state_size)
     # Under vmap over an extra axis (2 groups of 3) the same numbers come out.
     f = jax.jit(jax.vmap(lambda fr, pr: agent.apply(params, fr, pr)[0]))
