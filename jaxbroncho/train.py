@@ -214,8 +214,7 @@ def run(args) -> dict:
         sharding.initialize(args.coordinator, args.num_processes, args.process_id)
     c = cfg.ppo
     try:  # the env batch must split over the devices (several only where JAX sees them)
-        sharding.check_batch(c.num_envs, c.num_envs * c.rollout_steps // c.minibatches,
-                             len(jax.devices()))
+        sharding.check_batch(c.num_envs, c.minibatch_size, len(jax.devices()))
     except ValueError as err:
         raise SystemExit(f"train: {err}") from None
     logdir = Path(args.logdir or f"runs/{cfg.task.lower().replace(':', '_')}-{cfg.preset}")

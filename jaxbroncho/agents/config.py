@@ -255,6 +255,11 @@ class PPOConfig:
         return self.freeze_encoder or self.encoder_lr == 0
 
     @property
+    def minibatch_size(self) -> int:
+        """Transitions in one SGD minibatch: num_envs x rollout_steps / minibatches."""
+        return self.num_envs * self.rollout_steps // self.minibatches
+
+    @property
     def updates(self) -> int:
         """PPO updates the budget buys (at least one)."""
         return max(1, self.total_env_steps // (self.num_envs * self.rollout_steps))

@@ -187,8 +187,7 @@ class Run:
         # Stage III's env batch is split over every device (``sharding``): checked
         # before anything is built.
         self.devices = len(jax.devices())
-        sharding.check_batch(c.num_envs, c.num_envs * c.rollout_steps // c.minibatches,
-                             self.devices)
+        sharding.check_batch(c.num_envs, c.minibatch_size, self.devices)
         self.logdir.mkdir(parents=True, exist_ok=True)
         self.env = make_env(cfg, airway, progress)
         self.agent = make_agent(cfg)
@@ -223,11 +222,11 @@ class Run:
         the env batch split over them (``sharding.shard_update``)."""
         if self.devices == 1:
             return self._jit("update", make), ts
+        n = self.cfg.ppo.num_envs
         if "update" not in self._compiled:
-            self._compiled["update"] = sharding.shard_update(make(), ts, self.cfg.ppo.num_envs)[0]
-        shardings = sharding.train_state_shardings(ts, sharding.batch_mesh(),
-                                                   self.cfg.ppo.num_envs)
-        return self._compiled["update"], jax.device_put(ts, shardings)
+            self._compiled["update"], ts = sharding.shard_update(make(), ts, n)
+            return self._compiled["update"], ts
+        return self._compiled["update"], sharding.place(ts, n)
 
     # -- stages I and II -------------------------------------------------------
     def dataset(self) -> Dataset:

@@ -25,6 +25,7 @@ launch commands are in the README. Multi-host runs are not tested here
 from __future__ import annotations
 
 import jax
+import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 AXIS = "batch"
@@ -35,8 +36,6 @@ def batch_mesh(devices=None) -> Mesh:
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("batch_mesh: no devices")
-    import numpy as np
-
     return Mesh(np.asarray(devices), (AXIS,))
 
 
@@ -65,6 +64,12 @@ def train_state_shardings(ts, mesh: Mesh, num_envs: int):
     out = jax.tree.map(lambda _: whole, ts)
     return out.replace(env_state=jax.tree.map(batched, ts.env_state),
                        ep_return=jax.tree.map(batched, ts.ep_return))
+
+
+def place(ts, num_envs: int, mesh: Mesh | None = None):
+    """``ts`` on the mesh (default: all devices) with ``train_state_shardings``."""
+    mesh = batch_mesh() if mesh is None else mesh
+    return jax.device_put(ts, train_state_shardings(ts, mesh, num_envs))
 
 
 def shard_update(update, ts, num_envs: int, mesh: Mesh | None = None):

@@ -63,18 +63,19 @@ def bench_viewer(env, actions: int = 200, seed: int = 0, progress: bool = True,
     finally:
         server.stop()
     ms = 1e3 * np.asarray(press)
+    p50 = float(np.median(ms))
     return {
         "what": "viewer",
         # The bench contract (jaxbroncho.bench.CONTRACT): one key press at a time,
         # its median round trip as the time and its inverse as the rate.
         "batch": 1,
-        "seconds": float(np.median(ms)) / 1e3,
-        "per_s": 1e3 / float(np.median(ms)),
+        "seconds": p50 / 1e3,
+        "per_s": 1e3 / p50,
         "case": env.airway.config.name,
         "max_generation": int(env.airway.config.max_generation),
         "image_size": int(env.camera.height),
         "actions": int(len(ms)),
-        "p50_ms": round(float(np.median(ms)), 2),
+        "p50_ms": round(p50, 2),
         "p95_ms": round(float(np.percentile(ms, 95)), 2),
         "max_ms": round(float(ms.max()), 2),
         "mean_ms": round(float(ms.mean()), 2),
