@@ -6,7 +6,8 @@
 
 Stages: 1 (collect the dataset, pretrain the visual model and the proprio
 autoencoder), 2 (the fusion), 3 (PPO), eval (80 trials, greedy and sampled);
-``all`` runs them in order, reusing what ``--logdir`` already holds. With
+``encoder`` runs 1 and 2 (the encoder a transfer run copies: scripts/reproduce_table2.py),
+``all`` runs them all in order, reusing what ``--logdir`` already holds. With
 ``--json`` the last line is one JSON object (``eval_success_rate``,
 ``eval_success_rate_sampled``, ``na``, ``tl``, ``f_max``, ``f_mean``,
 ``wall_s``, ``env_steps``, ``checkpoint``, ...). Everything is checked
@@ -29,7 +30,7 @@ def parse(argv=None):
     ap.add_argument("--config", default="small", choices=PRESETS, help="preset (default small)")
     ap.add_argument("--task", default="UL5", help="UL5, UR5, LL5, LOBE:GEN[:RULE] or random")
     ap.add_argument("--case", default="default", help="airway case")
-    ap.add_argument("--stage", default="all", choices=("all", "1", "2", "3", "eval"))
+    ap.add_argument("--stage", default="all", choices=("all", "encoder", "1", "2", "3", "eval"))
     ap.add_argument("--logdir", default=None, help="run folder (default runs/<task>-<config>)")
     ap.add_argument("--resume", action="store_true",
                     help="continue the PPO run checkpointed under --logdir exactly")
@@ -241,8 +242,9 @@ def run(args) -> dict:
                  "fusion": cfg.encoder.fusion, "modality": cfg.encoder.modality}
     stage = args.stage
     loaded = job.load_encoder() if stage in ("3", "eval") or args.resume else None
-    if stage in ("all", "1", "2") and not (args.resume and loaded):
-        params, norm, losses = job.pretrain(("1", "2") if stage == "all" else (stage,))
+    if stage in ("all", "encoder", "1", "2") and not (args.resume and loaded):
+        params, norm, losses = job.pretrain(("1", "2") if stage in ("all", "encoder")
+                                            else (stage,))
         out["stage_losses"] = {k: v[-1] if isinstance(v, list) and v else v
                                for k, v in losses.items()}
     elif loaded is None:

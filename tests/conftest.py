@@ -43,6 +43,21 @@ def small_airway():
                             progress=False)
 
 
+@pytest.fixture()
+def script():
+    """``script(name)``: the module ``scripts/<name>.py``, loaded from its file (scripts/
+    is not a package)."""
+    import importlib.util
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load
+
+
 # Work units for ``--dist loadgroup`` (scripts/test.sh): one per file, as with
 # loadfile, except that the files in a group below run on one worker, where they
 # share compiled programs (tests/env/conftest.py's ``jitted`` reset and step: about

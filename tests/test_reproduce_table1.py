@@ -2,21 +2,14 @@
 (the commands it runs are the package's own, tested in their layers)."""
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).parents[1] / "scripts" / "reproduce_table1.py"
-
 
 @pytest.fixture()
-def table1():
-    spec = importlib.util.spec_from_file_location("reproduce_table1", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def table1(script):
+    return script("reproduce_table1")
 
 
 def test_tables_and_resume(table1, tmp_path, monkeypatch, capsys):
