@@ -65,7 +65,7 @@ def script():
 # the physics files' jit(step) of the tiny robot in the straight tube). Units go
 # out heaviest first (--no-loadscope-reorder keeps this order), so no long file
 # starts last while the other worker idles; keep the list in the order of a fresh
-# clone's --durations (summed per unit).
+# clone's --durations (summed per unit; measured at 852775e on an AMD EPYC).
 GROUPS = {
     "tests/env/test_env.py": "env-session",
     "tests/env/test_explorer.py": "env-session",
@@ -76,9 +76,11 @@ GROUPS = {
     # (tests/agents/conftest.py: about 2 minutes, built once instead of twice).
     "tests/agents/test_train.py": "agents-run",
     "tests/agents/test_bc.py": "agents-run",
-    # The notebooks compile the analysis tests' sensitivity program: after them,
-    # on one worker, they load it from the persistent cache.
+    # The notebooks compile the analysis tests' sensitivity program and the planner
+    # tests' receding horizon (notebook 02's small mode is their env and settings):
+    # after them, on one worker, they load both from the persistent cache.
     "tests/analysis/test_analysis.py": "analysis",
+    "tests/analysis/test_planner.py": "analysis",
     "tests/test_notebooks.py": "analysis",
     # The viewer's files share one jitted session and one viser server.
     "tests/viewer/test_session.py": "viewer-session",
@@ -86,16 +88,18 @@ GROUPS = {
     "tests/viewer/test_browser.py": "viewer-session",
 }
 HEAVIEST_FIRST = [
+    "physics",
+    "analysis",
+    "agents-run",
     "env-session",
     "tests/env/test_rollout.py",
-    "agents-run",
-    "tests/env/test_wrappers.py",
-    "physics",
+    "tests/agents/test_agent_networks.py",
     "viewer-session",
     "tests/agents/test_ppo_learns.py",
+    "tests/env/test_wrappers.py",
+    "tests/analysis/test_localise.py",
+    "tests/agents/test_ppo.py",
     "tests/render/test_render.py",
-    "analysis",
-    "tests/agents/test_agent_networks.py",
 ]
 
 
