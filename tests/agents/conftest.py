@@ -18,9 +18,13 @@ def small_case(small_airway, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_cfg(small_case):
-    """The tiny preset on a generation-2 target of the small case file, 4 PPO updates."""
+    """The tiny preset on a generation-2 target of the small case file, 4 PPO updates,
+    the encoder frozen in stage III as the default (small) preset's is. (The
+    fine-tuned update is tested on the corridor, test_ppo_learns.py: its unrolled
+    SGD steps with the CNN's gradient compile for minutes in the real env.)"""
     cfg = preset("tiny", task="LUL:2", case=small_case)
-    return cfg.replace(ppo=dataclasses.replace(cfg.ppo, total_env_steps=128))
+    return cfg.replace(ppo=dataclasses.replace(cfg.ppo, total_env_steps=128,
+                                               freeze_encoder=True))
 
 
 @pytest.fixture(scope="session")

@@ -31,8 +31,11 @@ def test_ppo_learns_the_corridor(freeze):
     quarter of the environments restart each update from the farthest along, and
     their episodes are counted apart from those from resets."""
     cfg = preset("tiny")
-    ppo = dataclasses.replace(cfg.ppo, num_envs=16, rollout_steps=16, epochs=4, minibatches=4,
-                              lr=1e-3, encoder_lr=1e-3, hidden=64, layers=2,
+    # Fine-tuned, each of the epochs x minibatches SGD steps is compiled apart (ppo.py
+    # unrolls them for the CNN's gradient): 2 x 2 there, 4 x 4 in the rolled loops.
+    epochs = 4 if freeze else 2
+    ppo = dataclasses.replace(cfg.ppo, num_envs=16, rollout_steps=16, epochs=epochs,
+                              minibatches=epochs, lr=1e-3, encoder_lr=1e-3, hidden=64, layers=2,
                               freeze_encoder=freeze, mask_actions=freeze,
                               restart_share=0.25 if freeze else 0.0)
     agent = Agent(cfg.encoder, SIZE, 3 * N_BACKBONE, ppo.hidden, ppo.layers,
