@@ -292,15 +292,18 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
                 parts["grad_norm"] = optax.global_norm(g)
                 return (optax.apply_updates(params, upd), opt_state), parts
 
-            return jax.lax.scan(step, (params, opt_state), (mbs, keys), unroll=True)
+            return jax.lax.scan(step, (params, opt_state), (mbs, keys), unroll=unroll)
 
-        # Both loops unrolled: XLA:CPU runs the CNN's gradient convolutions
-        # inside a while loop's body ~14x slower than the same ops outside
-        # one (jax-ml/jax#12868; measured here: 13.3 s against 0.9 s per
-        # minibatch of 256), so the 'epochs x minibatches' steps are laid
-        # out flat in the one program at the cost of compiling each.
+        # Both loops unrolled where the CNN trains: XLA:CPU runs its gradient
+        # convolutions inside a while loop's body ~14x slower than the same
+        # ops outside one (jax-ml/jax#12868; measured here: 13.3 s against
+        # 0.9 s per minibatch of 256), so the 'epochs x minibatches' steps are
+        # laid out flat in the one program at the cost of compiling each. A
+        # frozen encoder's SGD has no convolution (the heads on stored
+        # states): its loops stay rolled, one compiled step.
+        unroll = not frozen
         (params, opt_state), parts = jax.lax.scan(
-            epoch, (params, opt_state), jax.random.split(key, cfg.epochs), unroll=True)
+            epoch, (params, opt_state), jax.random.split(key, cfg.epochs), unroll=unroll)
         return params, opt_state, jax.tree.map(jnp.mean, parts)
 
     def update(ts: TrainState):
