@@ -55,30 +55,40 @@ COLUMNS = ("method", "task", "sr", "sr_std", "na", "tl", "f_max", "f_avg")
 SHARED = ("dataset.npz", "dataset.json", "demos.npz", "demos.json")
 
 
+def run_arguments(ap: argparse.ArgumentParser, table: str, seeds: int) -> None:
+    """The arguments both tables' scripts take: trials and seeds, folders, --redo."""
+    ap.add_argument("--trials", type=int, default=None, help="per seed (80; --quick 8)")
+    ap.add_argument("--seeds", type=int, default=None, help=f"reset seeds ({seeds}; --quick 1)")
+    ap.add_argument("--root", default=None, help=f"run folders (runs/{table}[-quick])")
+    ap.add_argument("--out", default=None, help="tables (docs/results; --quick: ROOT)")
+    ap.add_argument("--redo", action="store_true", help="run the named pairs again")
+
+
+def run_defaults(args, table: str, seeds: int) -> None:
+    """Fill in ``run_arguments``' defaults (``--quick``'s where it is given)."""
+    q = args.quick
+    if args.trials is None:
+        args.trials = 8 if q else 80
+    if args.seeds is None:
+        args.seeds = 1 if q else seeds
+    args.root = Path(args.root or (f"runs/{table}-quick" if q else f"runs/{table}"))
+    args.out = Path(args.out or (args.root if q else "docs/results"))
+
+
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    ap.add_argument("--trials", type=int, default=None, help="per seed (80; --quick 8)")
-    ap.add_argument("--seeds", type=int, default=None, help="reset seeds (3; --quick 1)")
     ap.add_argument("--dqnn-steps", type=int, default=None,
                     help="DQNN env steps (100,000; --quick 5,000)")
     ap.add_argument("--quick", action="store_true",
                     help="a reduced run: 20,000 PPO steps on 32 envs, 8 demonstrations, "
                          "fewer trials and seeds; checks the pipeline, not the paper's claim")
-    ap.add_argument("--root", default=None, help="run folders (runs/table1[-quick])")
-    ap.add_argument("--out", default=None, help="tables (docs/results; --quick: ROOT)")
-    ap.add_argument("--redo", action="store_true", help="run the named pairs again")
+    run_arguments(ap, "table1", seeds=3)
     args = ap.parse_args(argv)
-    q = args.quick
-    if args.trials is None:
-        args.trials = 8 if q else 80
-    if args.seeds is None:
-        args.seeds = 1 if q else 3
+    run_defaults(args, "table1", seeds=3)
     if args.dqnn_steps is None:
-        args.dqnn_steps = 5_000 if q else 100_000
-    args.root = Path(args.root or ("runs/table1-quick" if q else "runs/table1"))
-    args.out = Path(args.out or (args.root if q else "docs/results"))
+        args.dqnn_steps = 5_000 if args.quick else 100_000
     if args.trials < 1 or args.seeds < 1 or args.dqnn_steps < 1:
         ap.error("--trials, --seeds and --dqnn-steps must be at least 1")
     return args
@@ -154,15 +164,20 @@ def _fmt(x, digits=1):
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def write_tables(rows: list[dict], out: Path, args) -> None:
-    """``table1.csv`` and ``table1.md`` from the finished rows."""
-    out.mkdir(parents=True, exist_ok=True)
-    with (out / "table1.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+def write_csv(path: Path, rows: list[dict], columns) -> None:
+    """``rows`` as CSV with ``columns`` (floats to 3 decimals, None empty)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r[k] is None else round(r[k], 3) if isinstance(r[k], float)
-                            else r[k]) for k in COLUMNS})
+                            else r[k]) for k in columns})
+
+
+def write_tables(rows: list[dict], out: Path, args) -> None:
+    """``table1.csv`` and ``table1.md`` from the finished rows."""
+    write_csv(out / "table1.csv", rows, COLUMNS)
     lines = ["# Table I on this simulator", "",
              f"{args.trials} trials x {args.seeds} reset seeds per pair"
              f"{' (--quick: reduced budgets, not the paper claim)' if args.quick else ''}; "

@@ -34,7 +34,6 @@ evaluation.
 from __future__ import annotations
 
 import argparse
-import csv
 import functools
 import json
 import shutil
@@ -43,7 +42,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reproduce_table1 import _fmt, _module  # noqa: E402  (the same subprocess contract)
+from reproduce_table1 import (  # noqa: E402  (the same subprocess contract and arguments)
+    _fmt,
+    _module,
+    run_arguments,
+    run_defaults,
+    write_csv,
+)
 
 CASES = ("case1", "case2", "case3")
 GENERATIONS = (2, 3, 4, 5, 6)
@@ -64,23 +69,16 @@ def parse(argv=None):
     ap.add_argument("--encoder", default=None,
                     help="a train run folder whose encoder/ is transferred (default: "
                          "train --stage encoder on the default case's UL5 into ROOT/encoder)")
-    ap.add_argument("--trials", type=int, default=None, help="per seed (80; --quick 8)")
-    ap.add_argument("--seeds", type=int, default=None, help="reset seeds (1; --quick 1)")
     ap.add_argument("--steps", type=int, default=None,
                     help="PPO env steps per pair (the small preset's 400,000; --quick 20,000)")
     ap.add_argument("--quick", action="store_true",
                     help="a reduced run: 20,000 PPO steps on 32 envs, 8 demonstrations, "
                          "8 trials; checks the pipeline, not the paper's claim")
-    ap.add_argument("--root", default=None, help="run folders (runs/table2[-quick])")
-    ap.add_argument("--out", default=None, help="tables (docs/results; --quick: ROOT)")
-    ap.add_argument("--redo", action="store_true", help="run the named pairs again")
+    run_arguments(ap, "table2", seeds=1)
     args = ap.parse_args(argv)
-    q = args.quick
-    args.trials = args.trials if args.trials is not None else 8 if q else 80
-    args.seeds = args.seeds if args.seeds is not None else 1
-    args.steps = args.steps if args.steps is not None else 20_000 if q else None
-    args.root = Path(args.root or ("runs/table2-quick" if q else "runs/table2"))
-    args.out = Path(args.out or (args.root if q else "docs/results"))
+    run_defaults(args, "table2", seeds=1)
+    if args.steps is None and args.quick:
+        args.steps = 20_000
     if args.trials < 1 or args.seeds < 1 or (args.steps is not None and args.steps < 1):
         ap.error("--trials, --seeds and --steps must be at least 1")
     from jaxbroncho.airways import LOBE_NAMES
@@ -166,13 +164,7 @@ def run_pair(case: str, generation: int, source: Path, args) -> dict:
 
 def write_tables(rows: list[dict], out: Path, args) -> None:
     """``table2.csv`` and ``table2.md`` from the finished rows."""
-    out.mkdir(parents=True, exist_ok=True)
-    with (out / "table2.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r[k] is None else round(r[k], 3) if isinstance(r[k], float)
-                            else r[k]) for k in COLUMNS})
+    write_csv(out / "table2.csv", rows, COLUMNS)
     gens = sorted({r["generation"] for r in rows})
     cases = [c for c in CASES if any(r["case"] == c for r in rows)]
     cell = {(r["case"], r["generation"]): r for r in rows}
