@@ -139,8 +139,7 @@ def pick_task(case: str, generation: int, lobes) -> tuple[str | None, str | None
 def run_pair(case: str, generation: int, source: Path, args) -> dict:
     """Train the RL module on one case and generation (encoder frozen), and evaluate it."""
     task, missing = pick_task(case, generation, args.lobes)
-    row = {"case": case, "generation": generation, "task": task, "sr": None, "sr_std": None,
-           "na": None, "tl": None, "f_max": None, "f_avg": None, "train_s": None}
+    row = {**dict.fromkeys(COLUMNS), "case": case, "generation": generation, "task": task}
     if task is None:
         return {**row, "note": missing}
     run = args.root / case / f"g{generation}"

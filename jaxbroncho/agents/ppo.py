@@ -272,6 +272,8 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
                 total = total + bc_weight * bc
             return total, parts
 
+        unroll = not frozen  # why: at the epochs' scan below
+
         def epoch(carry, k):
             params, opt_state = carry
             if use_demos:
@@ -301,7 +303,6 @@ def make_update(agent: Agent, wrapper, cfg: PPOConfig, tx: optax.GradientTransfo
         # laid out flat in the one program at the cost of compiling each. A
         # frozen encoder's SGD has no convolution (the heads on stored
         # states): its loops stay rolled, one compiled step.
-        unroll = not frozen
         (params, opt_state), parts = jax.lax.scan(
             epoch, (params, opt_state), jax.random.split(key, cfg.epochs), unroll=unroll)
         return params, opt_state, jax.tree.map(jnp.mean, parts)

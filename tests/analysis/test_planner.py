@@ -70,7 +70,8 @@ def test_receding_horizon_reaches_a_generation_3_target(env, starts):
     # in docs/analysis.md), but most arrive, and none by force or a failed solve.
     assert res.success.sum() >= 3, (res.reason, res.generation, res.steps)
     assert np.isin(res.reason, (EXIT_SUCCESS, EXIT_TIME)).all(), res.reason
-    assert (res.generation[res.success] == 3).all() and (res.steps[~res.success] == 60).all()
+    assert (res.generation[res.success] == 3).all()
+    assert (res.steps[~res.success] == SETTINGS.max_steps).all()
     target = np.asarray(env.tasks.target[0])
     for i in range(4):
         last = res.tips[i, res.steps[i]]
