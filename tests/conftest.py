@@ -23,6 +23,22 @@ jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".cache" / "jax"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
+# JAXBRONCHO_COMPILE_LOG=FILE: append one tab-separated line per XLA compilation (the
+# test, the jitted function, the seconds, persistent-cache hits included as short ones)
+# to FILE.<worker>, to see where a fresh clone's suite spends its compile time.
+if os.environ.get("JAXBRONCHO_COMPILE_LOG"):
+    from jax._src import dispatch, monitoring
+
+    _log = open(f"{os.environ['JAXBRONCHO_COMPILE_LOG']}."
+                f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}", "a", buffering=1)
+
+    def _record(event, seconds, fun_name="?", **_):
+        if event == dispatch.BACKEND_COMPILE_EVENT:
+            test = os.environ.get("PYTEST_CURRENT_TEST", "-").rsplit(" ", 1)[0]
+            _log.write(f"{test}\t{fun_name}\t{seconds:.2f}\n")
+
+    monitoring.register_event_duration_secs_listener(_record)
+
 # A small anatomy that bakes in seconds: generations 0-4 at the default fine
 # spacing (0.25 mm) with a 2 mm band.
 SMALL = dict(max_generation=4, grid_band=2e-3, cloud_points=3000)
