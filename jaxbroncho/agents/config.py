@@ -19,10 +19,6 @@ PRESETS = ("small", "paper", "tiny")
 RESTART_SOURCES = ("running", "explorer")
 
 
-def _check(cls: str, name: str, value, lo, hi, kind=float):
-    check_number(cls, name, value, lo, hi, integer=kind is int)
-
-
 @dataclasses.dataclass(frozen=True)
 class EncoderConfig:
     """The state-representation model (paper Fig. 3, stages I and II).
@@ -52,11 +48,11 @@ class EncoderConfig:
             raise ValueError(f"{c}.channels and .blocks must be non-empty and of one length, "
                              f"got {self.channels!r} and {self.blocks!r}")
         for v in (*self.channels, *self.proprio_hidden):
-            _check(c, "channels/proprio_hidden", v, 1, 4096, int)
+            check_number(c, "channels/proprio_hidden", v, 1, 4096, integer=True)
         for v in self.blocks:
-            _check(c, "blocks", v, 1, 64, int)
-        _check(c, "embed", self.embed, 2, 4096, int)
-        _check(c, "heads", self.heads, 1, 64, int)
+            check_number(c, "blocks", v, 1, 64, integer=True)
+        check_number(c, "embed", self.embed, 2, 4096, integer=True)
+        check_number(c, "heads", self.heads, 1, 64, integer=True)
         if self.embed % self.heads:
             raise ValueError(f"{c}.embed = {self.embed} is not divisible by heads = {self.heads}")
         if self.fusion not in FUSIONS:
@@ -103,14 +99,14 @@ class PretrainConfig:
                 isinstance(r, str) and r.endswith(".npz") for r in self.recordings):
             raise ValueError(f"{c}.recordings must be a tuple of .npz paths, "
                              f"got {self.recordings!r}")
-        _check(c, "samples", self.samples, 16, 10_000_000, int)
-        _check(c, "collect_envs", self.collect_envs, 1, 65_536, int)
-        _check(c, "episode_steps", self.episode_steps, 2, 100_000, int)
-        _check(c, "noise", self.noise, 0.0, 1.0)
-        _check(c, "epochs_stage1", self.epochs_stage1, 0, 10_000, int)
-        _check(c, "epochs_stage2", self.epochs_stage2, 0, 10_000, int)
-        _check(c, "batch", self.batch, 1, self.samples, int)
-        _check(c, "lr", self.lr, 1e-8, 1.0)
+        check_number(c, "samples", self.samples, 16, 10_000_000, integer=True)
+        check_number(c, "collect_envs", self.collect_envs, 1, 65_536, integer=True)
+        check_number(c, "episode_steps", self.episode_steps, 2, 100_000, integer=True)
+        check_number(c, "noise", self.noise, 0.0, 1.0)
+        check_number(c, "epochs_stage1", self.epochs_stage1, 0, 10_000, integer=True)
+        check_number(c, "epochs_stage2", self.epochs_stage2, 0, 10_000, integer=True)
+        check_number(c, "batch", self.batch, 1, self.samples, integer=True)
+        check_number(c, "lr", self.lr, 1e-8, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,37 +202,37 @@ class PPOConfig:
 
     def __post_init__(self):
         c = "PPOConfig"
-        _check(c, "num_envs", self.num_envs, 1, 1_000_000, int)
-        _check(c, "rollout_steps", self.rollout_steps, 1, 100_000, int)
-        _check(c, "total_env_steps", self.total_env_steps, 1, 10**12, int)
-        _check(c, "epochs", self.epochs, 1, 1000, int)
-        _check(c, "minibatches", self.minibatches, 1, 100_000, int)
+        check_number(c, "num_envs", self.num_envs, 1, 1_000_000, integer=True)
+        check_number(c, "rollout_steps", self.rollout_steps, 1, 100_000, integer=True)
+        check_number(c, "total_env_steps", self.total_env_steps, 1, 10**12, integer=True)
+        check_number(c, "epochs", self.epochs, 1, 1000, integer=True)
+        check_number(c, "minibatches", self.minibatches, 1, 100_000, integer=True)
         if (self.num_envs * self.rollout_steps) % self.minibatches:
             raise ValueError(f"{c}: num_envs x rollout_steps = "
                              f"{self.num_envs * self.rollout_steps} is not divisible by "
                              f"minibatches = {self.minibatches}")
-        _check(c, "gamma", self.gamma, 0.0, 1.0)
-        _check(c, "gae_lambda", self.gae_lambda, 0.0, 1.0)
-        _check(c, "clip", self.clip, 1e-4, 1.0)
-        _check(c, "c1", self.c1, 0.0, 100.0)
-        _check(c, "c2", self.c2, 0.0, 100.0)
-        _check(c, "lr", self.lr, 1e-8, 1.0)
-        _check(c, "encoder_lr", self.encoder_lr, 0.0, 1.0)
+        check_number(c, "gamma", self.gamma, 0.0, 1.0)
+        check_number(c, "gae_lambda", self.gae_lambda, 0.0, 1.0)
+        check_number(c, "clip", self.clip, 1e-4, 1.0)
+        check_number(c, "c1", self.c1, 0.0, 100.0)
+        check_number(c, "c2", self.c2, 0.0, 100.0)
+        check_number(c, "lr", self.lr, 1e-8, 1.0)
+        check_number(c, "encoder_lr", self.encoder_lr, 0.0, 1.0)
         for name in ("freeze_encoder", "mask_actions", "head_proprio"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{c}.{name} must be a bool, got {getattr(self, name)!r}")
-        _check(c, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
-        _check(c, "restart_share", self.restart_share, 0.0, 1.0)
+        check_number(c, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
+        check_number(c, "restart_share", self.restart_share, 0.0, 1.0)
         if self.restart_source not in RESTART_SOURCES:
             raise ValueError(f"{c}.restart_source {self.restart_source!r} unknown; use one of "
                              f"{RESTART_SOURCES}")
-        _check(c, "explorer_trials", self.explorer_trials, 1, 4096, int)
-        _check(c, "episode_actions", self.episode_actions, 0, 100_000, int)
-        _check(c, "bc_trials", self.bc_trials, 0, 4096, int)
-        _check(c, "bc_epochs", self.bc_epochs, 1, 10_000, int)
-        _check(c, "bc_lr", self.bc_lr, 1e-8, 1.0)
-        _check(c, "bc_weight", self.bc_weight, 0.0, 1e3)
-        _check(c, "bc_decay", self.bc_decay, 0.0, 1.0)
+        check_number(c, "explorer_trials", self.explorer_trials, 1, 4096, integer=True)
+        check_number(c, "episode_actions", self.episode_actions, 0, 100_000, integer=True)
+        check_number(c, "bc_trials", self.bc_trials, 0, 4096, integer=True)
+        check_number(c, "bc_epochs", self.bc_epochs, 1, 10_000, integer=True)
+        check_number(c, "bc_lr", self.bc_lr, 1e-8, 1.0)
+        check_number(c, "bc_weight", self.bc_weight, 0.0, 1e3)
+        check_number(c, "bc_decay", self.bc_decay, 0.0, 1.0)
         if self.bc_weight and not self.bc_trials:
             raise ValueError(f"{c}.bc_weight needs bc_trials > 0 (the demonstrations)")
         if self.bc_weight and not self.encoder_frozen:
@@ -246,8 +242,8 @@ class PPOConfig:
         if self.restart_source == "explorer" and not self.restart_share:
             raise ValueError(f"{c}.restart_source 'explorer' needs restart_share > 0 "
                              "(the share of episodes that start from the explorer's states)")
-        _check(c, "hidden", self.hidden, 1, 65_536, int)
-        _check(c, "layers", self.layers, 1, 64, int)
+        check_number(c, "hidden", self.hidden, 1, 65_536, integer=True)
+        check_number(c, "layers", self.layers, 1, 64, integer=True)
 
     @property
     def encoder_frozen(self) -> bool:
@@ -319,17 +315,17 @@ class TrainConfig:
         c = "TrainConfig"
         if self.preset not in PRESETS:
             raise ValueError(f"{c}.preset {self.preset!r} unknown; use one of {PRESETS}")
-        _check(c, "image_size", self.image_size, 8, 1024, int)
+        check_number(c, "image_size", self.image_size, 8, 1024, integer=True)
         scale = 2 ** len(self.encoder.channels)
         if self.image_size % scale:
             raise ValueError(f"{c}.image_size = {self.image_size} must be divisible by "
                              f"2^{len(self.encoder.channels)} = {scale} (one halving per "
                              "CNN stage)")
-        _check(c, "n_backbone", self.n_backbone, 3, 256, int)
-        _check(c, "max_actions", self.max_actions, 1, 100_000, int)
-        _check(c, "eval_trials", self.eval_trials, 1, 100_000, int)
-        _check(c, "seed", self.seed, 0, 2**31 - 1, int)
-        _check(c, "log_every", self.log_every, 1, 10**9, int)
+        check_number(c, "n_backbone", self.n_backbone, 3, 256, integer=True)
+        check_number(c, "max_actions", self.max_actions, 1, 100_000, integer=True)
+        check_number(c, "eval_trials", self.eval_trials, 1, 100_000, integer=True)
+        check_number(c, "seed", self.seed, 0, 2**31 - 1, integer=True)
+        check_number(c, "log_every", self.log_every, 1, 10**9, integer=True)
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)

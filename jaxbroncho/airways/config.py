@@ -42,10 +42,6 @@ def horsfield_angle(gen: int) -> float:
     return math.radians(HORSFIELD_ANGLE_DEG[g])
 
 
-def _check(name: str, value, lo, hi, kind=float):
-    check_number("AirwayConfig", name, value, lo, hi, integer=kind is int)
-
-
 @dataclasses.dataclass(frozen=True)
 class AirwayConfig:
     """Parameters of one procedural airway tree and its baked SDF.
@@ -93,25 +89,27 @@ class AirwayConfig:
     source: str = ""
 
     def __post_init__(self):
+        c = "AirwayConfig"
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"AirwayConfig.name must be a non-empty string, got {self.name!r}")
         if not isinstance(self.source, str):
             raise ValueError(f"AirwayConfig.source must be a path string, got {self.source!r}")
-        _check("seed", self.seed, 0, 2**31 - 1, int)
-        _check("max_generation", self.max_generation, 3, MAX_SUPPORTED_GENERATION, int)
-        _check("size_scale", self.size_scale, 0.5, 1.5)
-        _check("diameter_scale", self.diameter_scale, 0.5, 1.5)
-        _check("angle_jitter_deg", self.angle_jitter_deg, 0.0, 30.0)
-        _check("tortuosity_deg", self.tortuosity_deg, 0.0, 60.0)
-        _check("upper_tortuosity_deg", self.upper_tortuosity_deg, 0.0, 60.0)
-        _check("upper_lift_deg", self.upper_lift_deg, -20.0, 40.0)
-        _check("points_per_branch", self.points_per_branch, 2, 16, int)
-        _check("taper", self.taper, 0.0, 0.3)
-        _check("blend", self.blend, 0.1, 1.0)
-        _check("cloud_points", self.cloud_points, 500, 100000, int)
-        _check("grid_spacing", self.grid_spacing, 5e-5, 5e-4)
-        _check("grid_band", self.grid_band, 1e-3, 2e-2)
-        _check("max_grid_bytes", self.max_grid_bytes, 2**20, 2**40, int)
+        check_number(c, "seed", self.seed, 0, 2**31 - 1, integer=True)
+        check_number(c, "max_generation", self.max_generation, 3, MAX_SUPPORTED_GENERATION,
+                     integer=True)
+        check_number(c, "size_scale", self.size_scale, 0.5, 1.5)
+        check_number(c, "diameter_scale", self.diameter_scale, 0.5, 1.5)
+        check_number(c, "angle_jitter_deg", self.angle_jitter_deg, 0.0, 30.0)
+        check_number(c, "tortuosity_deg", self.tortuosity_deg, 0.0, 60.0)
+        check_number(c, "upper_tortuosity_deg", self.upper_tortuosity_deg, 0.0, 60.0)
+        check_number(c, "upper_lift_deg", self.upper_lift_deg, -20.0, 40.0)
+        check_number(c, "points_per_branch", self.points_per_branch, 2, 16, integer=True)
+        check_number(c, "taper", self.taper, 0.0, 0.3)
+        check_number(c, "blend", self.blend, 0.1, 1.0)
+        check_number(c, "cloud_points", self.cloud_points, 500, 100000, integer=True)
+        check_number(c, "grid_spacing", self.grid_spacing, 5e-5, 5e-4)
+        check_number(c, "grid_band", self.grid_band, 1e-3, 2e-2)
+        check_number(c, "max_grid_bytes", self.max_grid_bytes, 2**20, 2**40, integer=True)
 
     def replace(self, **changes) -> AirwayConfig:
         return dataclasses.replace(self, **changes)

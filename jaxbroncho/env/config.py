@@ -30,10 +30,6 @@ EXIT_NONE, EXIT_SUCCESS, EXIT_FORCE, EXIT_ANGLE, EXIT_DISTANCE, EXIT_TIME, EXIT_
 EXIT_NAMES = ("running", "success", "force", "angle", "distance", "max_actions", "numerical")
 
 
-def _range(name, value, lo, hi, **kw):
-    check_number("EnvConfig", name, value, lo, hi, **kw)
-
-
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """The environment's settings (units in brackets).
@@ -134,6 +130,7 @@ class EnvConfig:
     anatomies: int = 1
 
     def __post_init__(self):
+        c = "EnvConfig"
         if is_case_file(self.case):  # an imported airway: the file must be a case file
             case_file_meta(self.case)
             if self.anatomies != 1:
@@ -145,7 +142,7 @@ class EnvConfig:
             task_spec(self.task)  # raises a ValueError naming the problem
         g0, g1 = self.random_generations
         for g in (g0, g1):
-            check_number("EnvConfig", "random_generations", g, 1, MAX_SUPPORTED_GENERATION,
+            check_number(c, "random_generations", g, 1, MAX_SUPPORTED_GENERATION,
                          integer=True)
         if not g0 <= g1:
             raise ValueError(
@@ -157,29 +154,29 @@ class EnvConfig:
             raise ValueError(
                 f"EnvConfig.random_lobes {self.random_lobes!r}: use lobes from {LOBES}"
             )
-        _range("w_distance", self.w_distance, 0.0, 1e4)
-        _range("w_angle", self.w_angle, 0.0, 1e4)
-        _range("w_progress", self.w_progress, 0.0, 1e5)
-        _range("w_stall", self.w_stall, 0.0, 1e4)
-        _range("break_penalty", self.break_penalty, -1e4, 0.0)
-        _range("goal_reward", self.goal_reward, 0.0, 1e4)
-        _range("success_radius", self.success_radius, 1e-4, 0.1)
-        _range("max_actions", self.max_actions, 1, 100_000, integer=True)
-        _range("force_exit", self.force_exit, 1e-3, 1e3)
-        _range("angle_exit", self.angle_exit, 0.1, math.pi)
-        _range("path_exit", self.path_exit, 1e-3, 0.2)
-        _range("image_size", self.image_size, 8, 1024, integer=True)
-        _range("fov_deg", self.fov_deg, 20.0, 170.0)
-        _range("n_backbone", self.n_backbone, 3, 256, integer=True)
-        _range("proprio_scale", self.proprio_scale, 1e-3, 10.0)
+        check_number(c, "w_distance", self.w_distance, 0.0, 1e4)
+        check_number(c, "w_angle", self.w_angle, 0.0, 1e4)
+        check_number(c, "w_progress", self.w_progress, 0.0, 1e5)
+        check_number(c, "w_stall", self.w_stall, 0.0, 1e4)
+        check_number(c, "break_penalty", self.break_penalty, -1e4, 0.0)
+        check_number(c, "goal_reward", self.goal_reward, 0.0, 1e4)
+        check_number(c, "success_radius", self.success_radius, 1e-4, 0.1)
+        check_number(c, "max_actions", self.max_actions, 1, 100_000, integer=True)
+        check_number(c, "force_exit", self.force_exit, 1e-3, 1e3)
+        check_number(c, "angle_exit", self.angle_exit, 0.1, math.pi)
+        check_number(c, "path_exit", self.path_exit, 1e-3, 0.2)
+        check_number(c, "image_size", self.image_size, 8, 1024, integer=True)
+        check_number(c, "fov_deg", self.fov_deg, 20.0, 170.0)
+        check_number(c, "n_backbone", self.n_backbone, 3, 256, integer=True)
+        check_number(c, "proprio_scale", self.proprio_scale, 1e-3, 10.0)
         if not isinstance(self.mask_undo, bool):
             raise ValueError(f"EnvConfig.mask_undo must be a bool, got {self.mask_undo!r}")
-        _range("mask_revisit", self.mask_revisit, 0, 64, integer=True)
-        _range("stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
+        check_number(c, "mask_revisit", self.mask_revisit, 0, 64, integer=True)
+        check_number(c, "stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
         # 10 mm: the default robot's insertion_init (20 mm) less insertion_min.
-        _range("insertion_jitter", self.insertion_jitter, 0.0, 1e-2)
-        _range("bend_jitter", self.bend_jitter, 0.0, 0.5)
-        _range("anatomies", self.anatomies, 1, MAX_ANATOMIES, integer=True)
+        check_number(c, "insertion_jitter", self.insertion_jitter, 0.0, 1e-2)
+        check_number(c, "bend_jitter", self.bend_jitter, 0.0, 0.5)
+        check_number(c, "anatomies", self.anatomies, 1, MAX_ANATOMIES, integer=True)
 
     def replace(self, **changes) -> EnvConfig:
         return dataclasses.replace(self, **changes)

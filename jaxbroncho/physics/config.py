@@ -34,10 +34,6 @@ ACTION_NAMES = (
 NUM_ACTIONS = len(ACTION_NAMES)
 
 
-def _check(name: str, value, lo, hi, lo_open: bool = True, integer: bool = False) -> None:
-    check_number("RobotConfig", name, value, lo, hi, lo_open=lo_open, integer=integer)
-
-
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
     """Dual-segment robot: outer sheath and inner endoscope on one centreline.
@@ -121,44 +117,49 @@ class RobotConfig:
     max_rotation: float = 0.3
 
     def __post_init__(self):
+        c = "RobotConfig"
         for name in ("sheath_E", "endo_E"):
-            _check(name, getattr(self, name), 0.0, 1e12)
+            check_number(c, name, getattr(self, name), 0.0, 1e12, lo_open=True)
         for name in ("sheath_A", "endo_A"):
-            _check(name, getattr(self, name), 0.0, 1e-2)
+            check_number(c, name, getattr(self, name), 0.0, 1e-2, lo_open=True)
         for name in ("sheath_I", "endo_I"):
-            _check(name, getattr(self, name), 0.0, 1e-6)
+            check_number(c, name, getattr(self, name), 0.0, 1e-6, lo_open=True)
         for name in ("sheath_length", "endo_length"):
-            _check(name, getattr(self, name), 0.0, 5.0)
+            check_number(c, name, getattr(self, name), 0.0, 5.0, lo_open=True)
         for name in ("sheath_diameter", "endo_diameter"):
-            _check(name, getattr(self, name), 0.0, 0.05)
+            check_number(c, name, getattr(self, name), 0.0, 0.05, lo_open=True)
         if self.endo_diameter >= self.sheath_diameter:
             raise ValueError(
                 f"RobotConfig.endo_diameter={self.endo_diameter} must be below "
                 f"sheath_diameter={self.sheath_diameter} (the endoscope runs inside)"
             )
-        _check("sheath_bend_length", self.sheath_bend_length, 0.0, self.sheath_length)
-        _check("endo_bend_length", self.endo_bend_length, 0.0, self.endo_length)
-        _check("sheath_bend_max", self.sheath_bend_max, 0.0, 2 * math.pi, lo_open=False)
-        _check("endo_bend_max", self.endo_bend_max, 0.0, 2 * math.pi, lo_open=False)
-        _check("insertion_min", self.insertion_min, 0.0, self.sheath_length)
-        _check("insertion_max", self.insertion_max, self.insertion_min, self.sheath_length)
-        _check("extension_min", self.extension_min, 0.0, self.endo_length)
-        _check("extension_max", self.extension_max, self.extension_min, self.endo_length)
-        _check("insertion_init", self.insertion_init, self.insertion_min, self.insertion_max,
-               lo_open=False)
-        _check("extension_init", self.extension_init, self.extension_min, self.extension_max,
-               lo_open=False)
-        _check("step_translation", self.step_translation, 0.0, 0.05)
-        _check("step_bend", self.step_bend, 0.0, math.pi)
+        check_number(c, "sheath_bend_length", self.sheath_bend_length, 0.0, self.sheath_length,
+                     lo_open=True)
+        check_number(c, "endo_bend_length", self.endo_bend_length, 0.0, self.endo_length,
+                     lo_open=True)
+        check_number(c, "sheath_bend_max", self.sheath_bend_max, 0.0, 2 * math.pi)
+        check_number(c, "endo_bend_max", self.endo_bend_max, 0.0, 2 * math.pi)
+        check_number(c, "insertion_min", self.insertion_min, 0.0, self.sheath_length, lo_open=True)
+        check_number(c, "insertion_max", self.insertion_max, self.insertion_min,
+                     self.sheath_length, lo_open=True)
+        check_number(c, "extension_min", self.extension_min, 0.0, self.endo_length, lo_open=True)
+        check_number(c, "extension_max", self.extension_max, self.extension_min, self.endo_length,
+                     lo_open=True)
+        check_number(c, "insertion_init", self.insertion_init, self.insertion_min,
+                     self.insertion_max)
+        check_number(c, "extension_init", self.extension_init, self.extension_min,
+                     self.extension_max)
+        check_number(c, "step_translation", self.step_translation, 0.0, 0.05, lo_open=True)
+        check_number(c, "step_bend", self.step_bend, 0.0, math.pi, lo_open=True)
         for name in ("n_sheath", "n_endo"):
-            _check(name, getattr(self, name), 1, 512, lo_open=False, integer=True)
-        _check("contact_stiffness", self.contact_stiffness, 0.0, 1e8, lo_open=False)
-        _check("max_iters", self.max_iters, 1, 1000, lo_open=False, integer=True)
-        _check("force_limit", self.force_limit, 0.0, 1e4)
-        _check("trial_iters", self.trial_iters, 1, self.max_iters, lo_open=False, integer=True)
-        _check("tol", self.tol, 0.0, 1.0)
-        _check("rtol", self.rtol, 0.0, 1.0, lo_open=False)
-        _check("max_rotation", self.max_rotation, 0.0, math.pi)
+            check_number(c, name, getattr(self, name), 1, 512, integer=True)
+        check_number(c, "contact_stiffness", self.contact_stiffness, 0.0, 1e8)
+        check_number(c, "max_iters", self.max_iters, 1, 1000, integer=True)
+        check_number(c, "force_limit", self.force_limit, 0.0, 1e4, lo_open=True)
+        check_number(c, "trial_iters", self.trial_iters, 1, self.max_iters, integer=True)
+        check_number(c, "tol", self.tol, 0.0, 1.0, lo_open=True)
+        check_number(c, "rtol", self.rtol, 0.0, 1.0)
+        check_number(c, "max_rotation", self.max_rotation, 0.0, math.pi, lo_open=True)
 
 
 @struct.dataclass
