@@ -7,6 +7,7 @@ at empty folders to time the suite as a fresh clone runs it.
 
 import fcntl
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -25,19 +26,26 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # JAXBRONCHO_COMPILE_LOG=FILE: append one tab-separated line per XLA compilation (the
 # test, the jitted function, the seconds, persistent-cache hits included as short ones)
-# to FILE.<worker>, to see where a fresh clone's suite spends its compile time.
+# and one per finished test (the test, "<end>", the wall clock) to FILE.<worker>, to
+# see where a fresh clone's suite spends its compile time and when each worker idles.
+_LOG = None
 if os.environ.get("JAXBRONCHO_COMPILE_LOG"):
     from jax._src import dispatch, monitoring
 
-    _log = open(f"{os.environ['JAXBRONCHO_COMPILE_LOG']}."
+    _LOG = open(f"{os.environ['JAXBRONCHO_COMPILE_LOG']}."
                 f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}", "a", buffering=1)
 
     def _record(event, seconds, fun_name="?", **_):
         if event == dispatch.BACKEND_COMPILE_EVENT:
             test = os.environ.get("PYTEST_CURRENT_TEST", "-").rsplit(" ", 1)[0]
-            _log.write(f"{test}\t{fun_name}\t{seconds:.2f}\n")
+            _LOG.write(f"{test}\t{fun_name}\t{seconds:.2f}\n")
 
     monitoring.register_event_duration_secs_listener(_record)
+
+
+def pytest_runtest_logfinish(nodeid, location):
+    if _LOG is not None:
+        _LOG.write(f"{nodeid}\t<end>\t{time.time():.1f}\n")
 
 # A small anatomy that bakes in seconds: generations 0-4 at the default fine
 # spacing (0.25 mm) with a 2 mm band.
