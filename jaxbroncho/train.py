@@ -38,6 +38,8 @@ def parse(argv=None):
     ap.add_argument("--steps", type=int, default=None,
                     help="PPO budget in env steps (small: 400,000)")
     ap.add_argument("--envs", type=int, default=None, help="parallel PPO environments (small: 64)")
+    ap.add_argument("--log-every", type=int, default=None,
+                    help="PPO updates between logged scalars and checkpoints (small: 5)")
     ap.add_argument("--lr", type=float, default=None,
                     help="the actor's and critic's Adam learning rate (default 3e-4)")
     ap.add_argument("--entropy", type=float, default=None,
@@ -161,6 +163,8 @@ def build_config(args):
         ppo["bc_weight"] = 0.0  # no demonstrations, so no DAPG term (the preset's 1.0)
     if args.seed is not None:
         top["seed"] = args.seed
+    if args.log_every is not None:
+        top["log_every"] = args.log_every
     if args.max_actions is not None:
         top["max_actions"] = args.max_actions
     if args.w_progress is not None:
