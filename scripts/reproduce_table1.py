@@ -197,7 +197,7 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
             f"{r['wall_s'] / 60:.0f} min |".replace(" ()", ""))
     lines += ["", "Made by `python scripts/reproduce_table1.py"
               f"{' --quick' if args.quick else ''}`; each pair's command and log are in "
-              f"`{args.root}/TASK/METHOD.log`."]
+              f"`{args.root}/TASK/METHOD.log` (not committed)."]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
 
 
