@@ -21,7 +21,10 @@ at generations 2 to 6, then counts successes over 80 trials. Here:
    ``evaluate`` over ``--seeds`` reset seeds of ``--trials`` trials.
 
 Each pair's result is ``ROOT/CASE/gG.json``, its command log beside it; a
-finished pair is not run again (``--redo`` runs the named pairs again). ROOT is
+finished pair is not run again (``--redo`` runs the named pairs again). A pair
+whose command fails is a 'failed' cell; the other pairs still run, the
+script exits non-zero at the end, and a second call runs the failed ones
+again. ROOT is
 ``runs/table2`` (``--quick``: ``runs/table2-quick``). Writes ``OUT/table2.csv``
 (one row per case and generation: case, generation, task, sr, sr_std, na, tl,
 f_max, f_avg, train_s) and ``OUT/table2.md`` (SR by generation, the paper's
@@ -137,7 +140,8 @@ def pick_task(case: str, generation: int, lobes) -> tuple[str | None, str | None
 
 
 def run_pair(case: str, generation: int, source: Path, args) -> dict:
-    """Train the RL module on one case and generation (encoder frozen), and evaluate it."""
+    """Train the RL module on one case and generation (encoder frozen), and evaluate it;
+    the row, with ``failed`` (the message) if either command failed."""
     task, missing = pick_task(case, generation, args.lobes)
     row = {**dict.fromkeys(COLUMNS), "case": case, "generation": generation, "task": task}
     if task is None:
@@ -149,12 +153,15 @@ def run_pair(case: str, generation: int, source: Path, args) -> dict:
     run.mkdir(parents=True)
     shutil.copytree(source / "encoder", run / "encoder")
     t0 = time.perf_counter()
-    trained = _module("jaxbroncho.train", ["--case", case, "--task", task, "--stage", "3",
-                                           "--freeze-encoder", "--logdir", str(run),
-                                           "--trials", "1", *budget(args)], log)
-    train_s = time.perf_counter() - t0
-    ev = _module("jaxbroncho.evaluate", [str(run), "--trials", str(args.trials), "--seeds",
-                                         str(args.seeds), "--greedy-only"], log)
+    try:
+        trained = _module("jaxbroncho.train", ["--case", case, "--task", task, "--stage", "3",
+                                               "--freeze-encoder", "--logdir", str(run),
+                                               "--trials", "1", *budget(args)], log)
+        train_s = time.perf_counter() - t0
+        ev = _module("jaxbroncho.evaluate", [str(run), "--trials", str(args.trials), "--seeds",
+                                             str(args.seeds), "--greedy-only"], log)
+    except SystemExit as err:  # the command's message names its log
+        return {**row, "failed": str(err)}
     return {**row, "sr": ev["sr"], "sr_std": ev["sr_std"], "na": ev["na"], "tl": ev["tl"],
             "f_max": ev["f_max_01n"], "f_avg": ev["f_avg_01n"], "train_s": round(train_s, 1),
             "env_steps": trained.get("env_steps"), "trials": args.trials, "seeds": args.seeds,
@@ -174,7 +181,8 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
              f"{args.trials} trials x {args.seeds} reset seed(s)"
              f"{' (--quick: reduced budgets, not the paper claim)' if args.quick else ''}. "
              "The paper's SR (EXACT'09 scans, another simulator) in brackets; '-' where the "
-             "case has no such target wide enough for the endoscope.", "",
+             "case has no such target wide enough for the endoscope; 'failed' where the "
+             "pair's command failed (its log says why; a second call runs it again).", "",
              "| case | " + " | ".join(f"gen {g}" for g in gens) + " | transfer training |",
              "|---|" + "---|" * len(gens) + "---|"]
     for c in cases:
@@ -187,7 +195,10 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
                 continue
             if r["train_s"] is not None:
                 times.append(r["train_s"])
-            sr = "-" if r["sr"] is None else f"{_fmt(r['sr'])} {r['task'].split(':')[0]}"
+            if r.get("failed"):
+                sr = f"failed {r['task'].split(':')[0]}"
+            else:
+                sr = "-" if r["sr"] is None else f"{_fmt(r['sr'])} {r['task'].split(':')[0]}"
             cells.append(f"{sr} ({paper})")
         mean = f"{sum(times) / len(times) / 60:.0f} min a target" if times else "-"
         lines.append(f"| {c} | " + " | ".join(cells) + f" | {mean} |")
@@ -201,7 +212,7 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
 
 def main(argv=None) -> None:
     args = parse(argv)
-    rows, source = [], None
+    rows, source, failed = [], None, []
     for case in args.cases:
         for g in args.generations:
             done = args.root / case / f"g{g}.json"
@@ -213,14 +224,20 @@ def main(argv=None) -> None:
                 done.parent.mkdir(parents=True, exist_ok=True)
                 print(f"{case} gen {g}: running (log {done.with_suffix('.log')})", flush=True)
                 row = run_pair(case, g, source, args)
-                done.write_text(json.dumps(row, indent=1))  # only once it has finished
-                print(f"{case} gen {g}: SR {_fmt(row['sr'])}%"
-                      + (f" in {row['train_s'] / 60:.0f} min" if row["train_s"] else
-                         f" ({row.get('note', '')})"), flush=True)
+                if row.get("failed"):  # one pair's command failed: the others still run
+                    failed.append(f"{case} gen {g}")
+                    print(f"{case} gen {g}: FAILED: {row['failed']}", flush=True)
+                else:
+                    done.write_text(json.dumps(row, indent=1))  # only once it has finished
+                    print(f"{case} gen {g}: SR {_fmt(row['sr'])}%"
+                          + (f" in {row['train_s'] / 60:.0f} min" if row["train_s"] else
+                             f" ({row.get('note', '')})"), flush=True)
             rows.append(row)
             write_tables(rows, args.out, args)
-    print(json.dumps({"rows": len(rows), "csv": str(args.out / "table2.csv"),
+    print(json.dumps({"rows": len(rows), "failed": failed, "csv": str(args.out / "table2.csv"),
                       "md": str(args.out / "table2.md")}))
+    if failed:  # not kept as finished: a second call runs them again
+        raise SystemExit(f"reproduce_table2: {len(failed)} pair(s) failed: {', '.join(failed)}")
 
 
 if __name__ == "__main__":

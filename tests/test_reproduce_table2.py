@@ -61,3 +61,32 @@ def test_bad_arguments_are_refused(table2, tmp_path):
     for argv in (["--trials", "0"], ["--lobes", "XYZ"], ["--encoder", str(tmp_path)]):
         with pytest.raises(SystemExit):
             table2.parse(argv)
+
+
+def test_a_failed_pair_leaves_the_others_and_runs_again(table2, tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def fake(case, generation, source, args):
+        calls.append(generation)
+        row = {**dict.fromkeys(table2.COLUMNS), "case": case, "generation": generation,
+               "task": f"LUL:{generation}"}
+        if generation == 3:
+            return {**row, "failed": "train failed (rc 1); see g3.log"}
+        return {**row, "sr": 75.0, "sr_std": 0.0, "train_s": 60.0}
+
+    monkeypatch.setattr(table2, "source_encoder", lambda args: tmp_path / "enc")
+    monkeypatch.setattr(table2, "run_pair", fake)
+    argv = ["--quick", "--cases", "case2", "--generations", "2", "3", "4",
+            "--root", str(tmp_path / "runs")]
+    with pytest.raises(SystemExit, match="1 pair\\(s\\) failed: case2 gen 3"):
+        table2.main(argv)
+    assert calls == [2, 3, 4]  # the pairs after the failed one still ran
+    out = capsys.readouterr().out
+    assert "case2 gen 3: FAILED: train failed (rc 1); see g3.log" in out
+    assert json.loads(out.strip().splitlines()[-1])["failed"] == ["case2 gen 3"]
+    md = (tmp_path / "runs" / "table2.md").read_text()
+    assert "| case2 | 75.0 LUL (100.0) | failed LUL (92.4) | 75.0 LUL (83.5) |" in md
+    calls.clear()  # the failed pair was not kept: a second call runs it alone again
+    with pytest.raises(SystemExit):
+        table2.main(argv)
+    assert calls == [3]
