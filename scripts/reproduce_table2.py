@@ -206,7 +206,7 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
               "4070); ours is the stage III command's wall time on this machine, compilation "
               "included.", "", "Made by `python scripts/reproduce_table2.py"
               f"{' --quick' if args.quick else ''}`; each pair's commands and log are in "
-              f"`{args.root}/CASE/gG.log`."]
+              f"`{args.root}/CASE/gG.log` (not committed)."]
     (out / "table2.md").write_text("\n".join(lines) + "\n")
 
 
