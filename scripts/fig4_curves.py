@@ -1,7 +1,7 @@
 """The paper's Fig. 4: RL learning curves of BronchoCopilot and its four ablations.
 
     python scripts/fig4_curves.py                                  # Table I's full runs
-    python scripts/fig4_curves.py --root runs/table1-quick --out docs/results/fig4-quick.png
+    python scripts/fig4_curves.py --root runs/table1-quick --out docs/results/fig4_curves-quick.png
 
 Reads the training scalars of the five agent variants that
 ``scripts/reproduce_table1.py`` trained (``ROOT/TASK/VARIANT/metrics.csv``,
@@ -18,7 +18,6 @@ docs/results/fig4_curves.png).
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
@@ -51,16 +50,16 @@ def smooth(x: np.ndarray, r: float = SMOOTHING) -> np.ndarray:
 
 def read_curves(path: Path) -> dict[str, np.ndarray]:
     """``metrics.csv`` -> {'env_steps': (T,), 'train/return': (T,), ...} (NaN where empty)."""
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    from jaxbroncho.agents.pipeline import read_metrics
+
+    m = read_metrics(path)
+    if not m:
         raise SystemExit(f"fig4: {path} holds no logged updates")
     names = ("env_steps",) + tuple(name for name, _ in PANELS)
-    missing = [n for n in names if n not in rows[0]]
+    missing = [n for n in names if n not in m]
     if missing:
         raise SystemExit(f"fig4: {path} has no column {', '.join(missing)}")
-    return {n: np.array([float(r[n]) if r[n] not in ("", None) else np.nan for r in rows])
-            for n in names}
+    return {n: m[n] for n in names}
 
 
 def find_runs(root: Path, tasks, variants) -> dict[str, dict[str, Path]]:

@@ -195,10 +195,8 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
                 continue
             if r["train_s"] is not None:
                 times.append(r["train_s"])
-            if r.get("failed"):
-                sr = f"failed {r['task'].split(':')[0]}"
-            else:
-                sr = "-" if r["sr"] is None else f"{_fmt(r['sr'])} {r['task'].split(':')[0]}"
+            sr = ("failed" if r.get("failed") else _fmt(r["sr"])) if r["task"] else "-"
+            sr += f" {r['task'].split(':')[0]}" if r["task"] else ""
             cells.append(f"{sr} ({paper})")
         mean = f"{sum(times) / len(times) / 60:.0f} min a target" if times else "-"
         lines.append(f"| {c} | " + " | ".join(cells) + f" | {mean} |")

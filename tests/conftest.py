@@ -30,13 +30,13 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 # see where a fresh clone's suite spends its compile time and when each worker idles.
 _LOG = None
 if os.environ.get("JAXBRONCHO_COMPILE_LOG"):
-    from jax._src import dispatch, monitoring
+    from jax import monitoring
 
     _LOG = open(f"{os.environ['JAXBRONCHO_COMPILE_LOG']}."
                 f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}", "a", buffering=1)
 
     def _record(event, seconds, fun_name="?", **_):
-        if event == dispatch.BACKEND_COMPILE_EVENT:
+        if event == "/jax/core/compile/backend_compile_duration":
             test = os.environ.get("PYTEST_CURRENT_TEST", "-").rsplit(" ", 1)[0]
             _LOG.write(f"{test}\t{fun_name}\t{seconds:.2f}\n")
 

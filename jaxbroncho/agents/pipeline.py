@@ -139,6 +139,18 @@ class Logger:
             self.writer.close()
 
 
+def read_metrics(csv_path: Path) -> dict[str, np.ndarray]:
+    """A run's ``metrics.csv`` (``Logger``) as {column: (T,) float array}, one entry
+    per logged update, NaN where a value is empty (no episode ended in the window);
+    {} for a file without rows."""
+    with Path(csv_path).open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {k: np.array([float(r[k]) if r.get(k) not in ("", None) else np.nan for r in rows])
+            for k in rows[0]}
+
+
 def plot_curves(csv_path: Path, out: Path, title: str) -> None:
     """Success rate, mean episode return and the path branch reached (its
     generation) of the training episodes against env steps."""
@@ -147,15 +159,13 @@ def plot_curves(csv_path: Path, out: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with csv_path.open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    m = read_metrics(csv_path)
+    if not m:
         return
-    x = np.array([float(r["env_steps"]) for r in rows])
+    x = m["env_steps"]
 
     def col(name):
-        return np.array([float(r[name]) if r.get(name) not in ("", None) else np.nan
-                         for r in rows])
+        return m.get(name, np.full(len(x), np.nan))
 
     branch = col("train/branch_reached")  # absent from runs logged before it
     panels = 3 if np.isfinite(branch).any() else 2
