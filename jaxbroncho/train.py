@@ -96,6 +96,10 @@ def parse(argv=None):
                          "robot to one of its last H actuations, so a greedy policy cannot "
                          "loop in a cycle of up to H + 1 moves (not the paper's; small: 16, "
                          "otherwise 0 = off)")
+    ap.add_argument("--prior", action=argparse.BooleanOptionalAction, default=None,
+                    help="the convenience prior of the paper's baselines: sheath actions "
+                         "before generation 3, endoscope actions after (not the paper's "
+                         "agent; default off)")
     ap.add_argument("--w-distance", type=float, default=None,
                     help="weight of the paper's r_d = -|tip - g_k|, 1/m (default 0)")
     ap.add_argument("--recordings", nargs="+", default=None, metavar="NPZ",
@@ -177,6 +181,8 @@ def build_config(args):
         top["mask_undo"] = args.mask_undo
     if args.mask_revisit is not None:
         top["mask_revisit"] = args.mask_revisit
+    if args.prior is not None:
+        top["prior"] = args.prior
     if args.trials is not None:
         top["eval_trials"] = args.trials
     pre = {}

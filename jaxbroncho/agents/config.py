@@ -287,8 +287,11 @@ class TrainConfig:
     mask_revisit: the env's ``mask_revisit`` (H: the action mask leaves out
       the actions that would return to one of the last H actuations; 0 = off,
       not the paper's).
-    reset_jitter: randomise each reset's insertion and bends (``EnvConfig``'s
-      jitter fields at their defaults) in training and evaluation.
+    prior: the env's ``prior``: the convenience prior of the paper's
+      baselines (sheath actions before generation 3, endoscope actions
+      after; an action of the other tube is mapped to the same action of
+      the allowed one). Off by default: the paper's agent drives both tubes.
+    seed: the run's seed (data, parameters, environments, evaluation).
     log_every: updates between logged scalars and checkpoints.
     """
 
@@ -305,6 +308,7 @@ class TrainConfig:
     w_stall: float = 0.3
     mask_undo: bool = False
     mask_revisit: int = 0
+    prior: bool = False
     seed: int = 0
     log_every: int = 5
     encoder: EncoderConfig = EncoderConfig()
@@ -336,7 +340,8 @@ class TrainConfig:
                     n_backbone=self.n_backbone, max_actions=self.max_actions,
                     w_distance=self.w_distance, w_angle=self.w_angle,
                     w_progress=self.w_progress, w_stall=self.w_stall,
-                    mask_undo=self.mask_undo, mask_revisit=self.mask_revisit)
+                    mask_undo=self.mask_undo, mask_revisit=self.mask_revisit,
+                    prior=self.prior)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -336,8 +336,8 @@ def make_env(case: str, task: str, image_size: int, max_actions: int, progress: 
     from jaxbroncho.env import BronchoEnv, EnvConfig
 
     settings = TrainConfig(case=case, task=task, image_size=image_size,
-                           max_actions=max_actions).env_settings()
-    return BronchoEnv(EnvConfig(**settings, prior=True), progress=progress)
+                           max_actions=max_actions, prior=True).env_settings()
+    return BronchoEnv(EnvConfig(**settings), progress=progress)
 
 
 def main(argv=None) -> None:
