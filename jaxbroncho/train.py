@@ -96,6 +96,11 @@ def parse(argv=None):
                          "robot to one of its last H actuations, so a greedy policy cannot "
                          "loop in a cycle of up to H + 1 moves (not the paper's; small: 16, "
                          "otherwise 0 = off)")
+    ap.add_argument("--break-penalty", type=float, default=None,
+                    help="r_b, the reward of an exit: force, angle or off the path "
+                         "(default -20)")
+    ap.add_argument("--goal-reward", type=float, default=None,
+                    help="r_g, the reward of reaching the target (default 10)")
     ap.add_argument("--prior", action=argparse.BooleanOptionalAction, default=None,
                     help="the convenience prior of the paper's baselines: sheath actions "
                          "before generation 3, endoscope actions after (not the paper's "
@@ -181,6 +186,10 @@ def build_config(args):
         top["mask_undo"] = args.mask_undo
     if args.mask_revisit is not None:
         top["mask_revisit"] = args.mask_revisit
+    if args.break_penalty is not None:
+        top["break_penalty"] = args.break_penalty
+    if args.goal_reward is not None:
+        top["goal_reward"] = args.goal_reward
     if args.prior is not None:
         top["prior"] = args.prior
     if args.trials is not None:
