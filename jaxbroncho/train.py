@@ -96,6 +96,10 @@ def parse(argv=None):
                          "robot to one of its last H actuations, so a greedy policy cannot "
                          "loop in a cycle of up to H + 1 moves (not the paper's; small: 16, "
                          "otherwise 0 = off)")
+    ap.add_argument("--w-off", type=float, default=None,
+                    help="weight of the approach to the path, 1/m: the tip's distance from "
+                         "the path before a step less after it, so leaving the path into a "
+                         "wrong branch costs at once (default 0)")
     ap.add_argument("--break-penalty", type=float, default=None,
                     help="r_b, the reward of an exit: force, angle or off the path "
                          "(default -20)")
@@ -186,6 +190,8 @@ def build_config(args):
         top["mask_undo"] = args.mask_undo
     if args.mask_revisit is not None:
         top["mask_revisit"] = args.mask_revisit
+    if args.w_off is not None:
+        top["w_off"] = args.w_off
     if args.break_penalty is not None:
         top["break_penalty"] = args.break_penalty
     if args.goal_reward is not None:

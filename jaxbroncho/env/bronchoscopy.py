@@ -193,7 +193,7 @@ class BronchoEnv(Env):
 
     # The config fields that only enter the step's arithmetic: changing them
     # needs no new task table, grid, camera or fields.
-    SETTINGS = ("w_distance", "w_angle", "w_progress", "w_stall", "break_penalty",
+    SETTINGS = ("w_distance", "w_angle", "w_progress", "w_off", "w_stall", "break_penalty",
                 "goal_reward", "success_radius", "max_actions", "force_exit", "angle_exit",
                 "path_exit", "proprio_scale", "prior", "mask_undo", "mask_revisit",
                 "stiffness_jitter", "insertion_jitter", "bend_jitter")
@@ -379,6 +379,9 @@ class BronchoEnv(Env):
             cfg, tip, robot_dir, branch_dir, t.ends[es.task, k], t.target[es.task], f_now,
             path_dist, progress,
         )
+        # The approach to the path: its distance before the step less after.
+        terms["r_o"] = (locate(tip_before, lines, num, es.k)[1] - path_dist).astype(reward.dtype)
+        reward = reward + cfg.w_off * terms["r_o"]
         # The stall cost: the actuators stalled at their force limit against the wall.
         terms["r_s"] = -robot.stalled.astype(reward.dtype)
         reward = reward + cfg.w_stall * terms["r_s"]
@@ -606,5 +609,5 @@ class BronchoEnv(Env):
     @staticmethod
     def _zero_terms() -> dict:
         z = jnp.zeros(())
-        return {"r_d": z, "r_a": z, "r_p": z, "r_b": z, "r_g": z, "angle": z, "r_s": z}
+        return {"r_d": z, "r_a": z, "r_p": z, "r_b": z, "r_g": z, "angle": z, "r_s": z, "r_o": z}
 
