@@ -235,31 +235,54 @@ def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
 
 @pytest.fixture(scope="module")
 def prior_env(env):
-    """``env`` with the convenience prior and a stall cost, and its jitted step."""
-    e = BronchoEnv(env.config.replace(prior=True, w_stall=0.5), airway=env.airway,
+    """``env`` with the convenience prior, a stall cost and the approach term, and its
+    jitted step."""
+    e = BronchoEnv(env.config.replace(prior=True, w_stall=0.5, w_off=50.0), airway=env.airway,
                    robot=env.robot_config, camera=env.camera, progress=False)
     return e, jax.jit(e.step)
 
 
-def test_stall_cost_by_hand(prior_env, first_state):
+def _path_distance(p, lines, num):
+    """numpy: distance from p (3,) to the nearest segment of the path's first ``num``
+    branch polylines (K, P, 3)."""
+    best = np.inf
+    for line in np.asarray(lines[:num], np.float64):
+        a, ab = line[:-1], np.diff(line, axis=0)
+        t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0, 1)
+        best = min(best, np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=-1)))
+    return best
+
+
+def test_stall_cost_and_path_approach_by_hand(prior_env, first_state):
     """A sheath bent fully to one side and pushed on stalls against the trachea's wall
     at the actuators' force limit; that step's reward carries w_stall * r_s with
-    r_s = -1, and every step's reward is the sum of its weighted terms."""
+    r_s = -1. As the bent tip swings off the trachea's centerline, r_o is the tip's
+    distance from the path (recomputed with numpy) before the step less after it.
+    Every step's reward is the sum of its weighted terms."""
     e, step = prior_env
     cfg = e.config
     s = first_state
-    stalled = []
+    task = int(s.pipeline_state.task)
+    lines, num = np.asarray(e.tasks.lines[task]), int(e.tasks.num[task])
+    stalled, approach = [], []
     for a in [2] * 8 + [0] * 40:
+        before = _path_distance(np.asarray(s.pipeline_state.robot.nodes[-1], np.float64),
+                                lines, num)
         s = step(s, jnp.int32(a))
         t = {k: float(v) for k, v in s.info["terms"].items()}
         want = (cfg.w_distance * t["r_d"] + cfg.w_angle * t["r_a"] + cfg.w_progress * t["r_p"]
-                + cfg.w_stall * t["r_s"] + t["r_b"] + t["r_g"])
+                + cfg.w_off * t["r_o"] + cfg.w_stall * t["r_s"] + t["r_b"] + t["r_g"])
         assert float(s.reward) == pytest.approx(want, rel=1e-5, abs=1e-6)
         assert t["r_s"] == -float(s.pipeline_state.robot.stalled)
+        after = _path_distance(np.asarray(s.pipeline_state.robot.nodes[-1], np.float64),
+                               lines, num)
+        assert t["r_o"] == pytest.approx(before - after, abs=2e-6)
         stalled.append(bool(s.pipeline_state.robot.stalled))
+        approach.append(t["r_o"])
         if float(s.done):
             break
     assert any(stalled), "the bent sheath should stall on the wall"
+    assert min(approach) < -1e-4, "bending the sheath should move its tip off the path"
 
 
 def test_blocked_actions_leave_the_mask_until_the_robot_moves(env, jitted, first_state):
