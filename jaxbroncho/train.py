@@ -100,6 +100,10 @@ def parse(argv=None):
                     help="weight of the approach to the path, 1/m: the tip's distance from "
                          "the path before a step less after it, so leaving the path into a "
                          "wrong branch costs at once (default 0)")
+    ap.add_argument("--w-aim", type=float, default=None,
+                    help="weight of the tip's turn towards the path ahead, 1/rad: its "
+                         "angle to the path point a few radii ahead before a step less "
+                         "after it (default 0)")
     ap.add_argument("--break-penalty", type=float, default=None,
                     help="r_b, the reward of an exit: force, angle or off the path "
                          "(default -20)")
@@ -192,6 +196,8 @@ def build_config(args):
         top["mask_revisit"] = args.mask_revisit
     if args.w_off is not None:
         top["w_off"] = args.w_off
+    if args.w_aim is not None:
+        top["w_aim"] = args.w_aim
     if args.break_penalty is not None:
         top["break_penalty"] = args.break_penalty
     if args.goal_reward is not None:

@@ -284,6 +284,8 @@ class TrainConfig:
       wall until the action limit (docs/agents.md); 0 is the paper's form.
     w_off: the env's ``w_off`` (r_o, the approach to the path, 1/m; a
       potential difference beside r_p; 0 = off, the paper's reward).
+    w_aim: the env's ``w_aim`` (r_m, the tip's turn towards the path ahead,
+      1/rad; a potential difference; 0 = off, the paper's reward).
     break_penalty, goal_reward: r_b on an exit (force, angle, off the path)
       and r_g on success (``EnvConfig``: -20 and +10; the paper gives none).
     mask_undo: the env's ``mask_undo`` (the action mask leaves out the
@@ -311,6 +313,7 @@ class TrainConfig:
     w_progress: float = 100.0
     w_stall: float = 0.3
     w_off: float = 0.0
+    w_aim: float = 0.0
     break_penalty: float = -20.0
     goal_reward: float = 10.0
     mask_undo: bool = False
@@ -347,7 +350,8 @@ class TrainConfig:
                     n_backbone=self.n_backbone, max_actions=self.max_actions,
                     w_distance=self.w_distance, w_angle=self.w_angle,
                     w_progress=self.w_progress, w_stall=self.w_stall, w_off=self.w_off,
-                    break_penalty=self.break_penalty, goal_reward=self.goal_reward,
+                    w_aim=self.w_aim, break_penalty=self.break_penalty,
+                    goal_reward=self.goal_reward,
                     mask_undo=self.mask_undo, mask_revisit=self.mask_revisit,
                     prior=self.prior)
 

@@ -38,6 +38,7 @@ from jaxbroncho.env.config import (
     anatomy_configs,
 )
 from jaxbroncho.env.reward import (
+    aim_misalignment,
     locate,
     remaining_path,
     reward_and_exit,
@@ -53,6 +54,10 @@ PRIOR_GENERATION = 3  # the convenience prior switches tubes at this generation
 # An action that moves the actuation by less than this fraction of its step is
 # spent: at a limit (``physics.action_moves``) or blocked against the wall.
 BLOCKED_FRACTION = 0.25
+# The aim term r_m aims at the path point this far past the tip's projection:
+# 4 radii of the current branch, clipped to 5-20 mm (the look-ahead
+# explorer's defaults, ``ExplorerConfig.lookahead*``).
+AIM_RADII, AIM_MIN, AIM_MAX = 4.0, 5e-3, 20e-3
 
 
 @struct.dataclass
@@ -193,7 +198,7 @@ class BronchoEnv(Env):
 
     # The config fields that only enter the step's arithmetic: changing them
     # needs no new task table, grid, camera or fields.
-    SETTINGS = ("w_distance", "w_angle", "w_progress", "w_off", "w_stall", "break_penalty",
+    SETTINGS = ("w_distance", "w_angle", "w_progress", "w_off", "w_aim", "w_stall", "break_penalty",
                 "goal_reward", "success_radius", "max_actions", "force_exit", "angle_exit",
                 "path_exit", "proprio_scale", "prior", "mask_undo", "mask_revisit",
                 "stiffness_jitter", "insertion_jitter", "bend_jitter")
@@ -363,10 +368,10 @@ class BronchoEnv(Env):
         model = self.robot_model(es.stiffness)
         if cfg.prior:
             action = self.apply_prior(es, action)
-        tip_before = physics.tip_pose(model, es.robot)[0]
+        tip_before, rot_before = physics.tip_pose(model, es.robot)
         robot = physics.apply_action(model, es.robot, action)
         robot = physics.solve(model, self.contact, robot, *self.insertion(es.task))
-        tip, _ = physics.tip_pose(model, robot)
+        tip, rot = physics.tip_pose(model, robot)
         frame, brightness = self._frame(model, robot)
 
         t = self.tasks
@@ -382,6 +387,14 @@ class BronchoEnv(Env):
         # The approach to the path: its distance before the step less after.
         terms["r_o"] = (locate(tip_before, lines, num, es.k)[1] - path_dist).astype(reward.dtype)
         reward = reward + cfg.w_off * terms["r_o"]
+        # The aim: how much nearer the tip's direction turned to the path ahead.
+        radius = t.radius[es.task]
+        aim = (AIM_RADII, AIM_MIN, AIM_MAX)
+        terms["r_m"] = (
+            aim_misalignment(lines, num, radius, es.k, tip_before, rot_before[:, 2], *aim)
+            - aim_misalignment(lines, num, radius, k, tip, rot[:, 2], *aim)
+        ).astype(reward.dtype)
+        reward = reward + cfg.w_aim * terms["r_m"]
         # The stall cost: the actuators stalled at their force limit against the wall.
         terms["r_s"] = -robot.stalled.astype(reward.dtype)
         reward = reward + cfg.w_stall * terms["r_s"]
@@ -609,5 +622,6 @@ class BronchoEnv(Env):
     @staticmethod
     def _zero_terms() -> dict:
         z = jnp.zeros(())
-        return {"r_d": z, "r_a": z, "r_p": z, "r_b": z, "r_g": z, "angle": z, "r_s": z, "r_o": z}
+        return {name: z for name in ("r_d", "r_a", "r_p", "r_b", "r_g", "angle", "r_s", "r_o",
+                                     "r_m")}
 

@@ -42,8 +42,8 @@ class EnvConfig:
       random_generations: inclusive generation range of random targets.
       random_lobes: lobes of random targets.
     Reward (paper Eq. 1-5, and two terms of ours):
-    R = w_distance * r_d + w_angle * r_a + w_progress * r_p + w_off * r_o + w_stall * r_s
-        + r_b + r_g.
+    R = w_distance * r_d + w_angle * r_a + w_progress * r_p + w_off * r_o + w_aim * r_m
+        + w_stall * r_s + r_b + r_g.
       w_distance: weight of r_d = -||tip - g_k|| [1/m].
       w_angle: weight of r_a = -(exp(angle / pi) - 1) [-].
       w_progress: weight of r_p, the step's progress along the reference
@@ -60,6 +60,13 @@ class EnvConfig:
         the path into a wrong branch pays for every millimetre at once
         (r_p alone pays nothing there until the ``path_exit``) and earns it
         back by returning.
+      w_aim: weight of r_m, the step's turn towards the path ahead: the angle
+        between the tip's direction and the path point 4 branch radii
+        (5-20 mm) past its projection, before the step less after it [rad]
+        (``reward.aim_misalignment``, the look-ahead explorer's misalignment)
+        [1/rad; 0 = off]. A potential difference too: a bend that points
+        the tip into the next branch pays at once, where r_p pays only for
+        the insertion that follows it.
       w_stall: weight of r_s = -1 on a step whose actuators stalled at their
         force limit against the wall (``RobotState.stalled``), 0 otherwise [-;
         0 = the paper's reward]. The actuators stall at 2 N, below the 3 N
@@ -119,6 +126,7 @@ class EnvConfig:
     w_angle: float = 0.1
     w_progress: float = 0.0
     w_off: float = 0.0
+    w_aim: float = 0.0
     w_stall: float = 0.0
     break_penalty: float = -20.0
     goal_reward: float = 10.0
@@ -168,6 +176,7 @@ class EnvConfig:
         check_number(c, "w_angle", self.w_angle, 0.0, 1e4)
         check_number(c, "w_progress", self.w_progress, 0.0, 1e5)
         check_number(c, "w_off", self.w_off, 0.0, 1e5)
+        check_number(c, "w_aim", self.w_aim, 0.0, 1e4)
         check_number(c, "w_stall", self.w_stall, 0.0, 1e4)
         check_number(c, "break_penalty", self.break_penalty, -1e4, 0.0)
         check_number(c, "goal_reward", self.goal_reward, 0.0, 1e4)

@@ -46,7 +46,14 @@ import jax.numpy as jnp
 from jaxbroncho import physics
 from jaxbroncho.checks import check_number
 from jaxbroncho.env.bronchoscopy import PRIOR_GENERATION, SHEATH_ACTIONS, BronchoEnv, EnvState
-from jaxbroncho.env.reward import branch_distances, locate, project_on_path, safe_norm
+from jaxbroncho.env.reward import (
+    aim_misalignment,
+    aim_point,
+    branch_distances,
+    locate,
+    project_on_path,
+    safe_norm,
+)
 
 # Action offsets within a tube's six (physics.ACTION_NAMES).
 INSERT, RETRACT, BENDX_POS, BENDX_NEG, BENDY_POS, BENDY_NEG = range(6)
@@ -169,24 +176,11 @@ class ExplorerConfig:
             check_number("ExplorerConfig", name, getattr(self, name), lo, hi)
 
 
-def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:
-    """The point ``ahead`` metres along the path past the tip's projection (3,).
-
-    ``k`` (the current branch), if given, restricts the projection to branches
-    k and k + 1, so a path that doubles back near itself is not short-cut.
-    """
-    pts, s, s_tip, _ = project_on_path(lines, num, tip, k)
-    s_aim = jnp.minimum(s_tip + ahead, s[-1])
-    return jnp.stack([jnp.interp(s_aim, s, pts[:, i]) for i in range(3)])
-
-
 def _misalignment(model, robot, lines, num, radius, k, cfg) -> jax.Array:
     """() rad: angle between the tip's direction and the aim point."""
     tip, rot = physics.tip_pose(model, robot)
-    ahead = jnp.clip(cfg.lookahead_radii * radius[k], cfg.lookahead_min, cfg.lookahead)
-    u = aim_point(lines, num, tip, ahead, k) - tip
-    u = u / safe_norm(u)
-    return jnp.arccos(jnp.clip(u @ rot[:, 2], -1.0, 1.0))
+    return aim_misalignment(lines, num, radius, k, tip, rot[:, 2], cfg.lookahead_radii,
+                            cfg.lookahead_min, cfg.lookahead)
 
 
 def _endoscope_leads(env: BronchoEnv, es: EnvState, cfg: ExplorerConfig) -> jax.Array:

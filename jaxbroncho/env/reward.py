@@ -109,6 +109,30 @@ def remaining_path(tip: jax.Array, lines: jax.Array, num: jax.Array, k: jax.Arra
     return s[-1] - s_tip
 
 
+def aim_point(lines: jax.Array, num: jax.Array, tip: jax.Array, ahead, k=None) -> jax.Array:
+    """The point ``ahead`` metres along the path past the tip's projection (3,), m.
+
+    ``k`` (the current branch), if given, restricts the projection to branches
+    k and k + 1, so a path that doubles back near itself is not short-cut.
+    """
+    pts, s, s_tip, _ = project_on_path(lines, num, tip, k)
+    s_aim = jnp.minimum(s_tip + ahead, s[-1])
+    return jnp.stack([jnp.interp(s_aim, s, pts[:, i]) for i in range(3)])
+
+
+def aim_misalignment(lines, num, radius, k, tip, direction, radii, lo, hi) -> jax.Array:
+    """() rad: the angle between the tip's ``direction`` (3,) and the point ahead on
+    the path it should aim at (``aim_point``, ``clip(radii * radius[k], lo, hi)``
+    metres past the tip's projection on branches k and k + 1).
+
+    ``lines`` (K, P, 3) m, ``num`` () int, ``radius`` (K,) m (the path branches'
+    lumen radii), ``k`` () int, ``tip`` (3,) m; ``radii`` [-], ``lo``, ``hi`` [m].
+    Used by the look-ahead explorer's score and the env's aim term r_m.
+    """
+    ahead = jnp.clip(radii * radius[k], lo, hi)
+    return angle_between(direction, aim_point(lines, num, tip, ahead, k) - tip)
+
+
 def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:
     """Angle between two vectors, rad, safe at zero length."""
     nu, nv = safe_norm(u), safe_norm(v)
