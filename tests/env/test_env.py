@@ -237,7 +237,8 @@ def test_non_finite_physics_ends_the_episode_cleanly(env, jitted):
 def prior_env(env):
     """``env`` with the convenience prior, a stall cost and the approach term, and its
     jitted step."""
-    e = BronchoEnv(env.config.replace(prior=True, w_stall=0.5, w_off=50.0), airway=env.airway,
+    e = BronchoEnv(env.config.replace(prior=True, w_stall=0.5, w_off=50.0, w_aim=2.0),
+                   airway=env.airway,
                    robot=env.robot_config, camera=env.camera, progress=False)
     return e, jax.jit(e.step)
 
@@ -264,14 +265,15 @@ def test_stall_cost_and_path_approach_by_hand(prior_env, first_state):
     s = first_state
     task = int(s.pipeline_state.task)
     lines, num = np.asarray(e.tasks.lines[task]), int(e.tasks.num[task])
-    stalled, approach = [], []
+    stalled, approach, turn = [], [], []
     for a in [2] * 8 + [0] * 40:
         before = _path_distance(np.asarray(s.pipeline_state.robot.nodes[-1], np.float64),
                                 lines, num)
         s = step(s, jnp.int32(a))
         t = {k: float(v) for k, v in s.info["terms"].items()}
         want = (cfg.w_distance * t["r_d"] + cfg.w_angle * t["r_a"] + cfg.w_progress * t["r_p"]
-                + cfg.w_off * t["r_o"] + cfg.w_stall * t["r_s"] + t["r_b"] + t["r_g"])
+                + cfg.w_off * t["r_o"] + cfg.w_aim * t["r_m"] + cfg.w_stall * t["r_s"]
+                + t["r_b"] + t["r_g"])
         assert float(s.reward) == pytest.approx(want, rel=1e-5, abs=1e-6)
         assert t["r_s"] == -float(s.pipeline_state.robot.stalled)
         after = _path_distance(np.asarray(s.pipeline_state.robot.nodes[-1], np.float64),
@@ -279,10 +281,13 @@ def test_stall_cost_and_path_approach_by_hand(prior_env, first_state):
         assert t["r_o"] == pytest.approx(before - after, abs=2e-6)
         stalled.append(bool(s.pipeline_state.robot.stalled))
         approach.append(t["r_o"])
+        turn.append(t["r_m"])
         if float(s.done):
             break
     assert any(stalled), "the bent sheath should stall on the wall"
     assert min(approach) < -1e-4, "bending the sheath should move its tip off the path"
+    # Bending away from the trachea's axis turns the tip from the path ahead.
+    assert sum(turn[:8]) < -0.1
 
 
 def test_blocked_actions_leave_the_mask_until_the_robot_moves(env, jitted, first_state):

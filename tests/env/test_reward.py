@@ -15,7 +15,13 @@ from jaxbroncho.env.config import (
     EXIT_SUCCESS,
     EnvConfig,
 )
-from jaxbroncho.env.reward import angle_between, locate, remaining_path, reward_and_exit
+from jaxbroncho.env.reward import (
+    aim_misalignment,
+    angle_between,
+    locate,
+    remaining_path,
+    reward_and_exit,
+)
 
 CFG = EnvConfig(w_distance=10.0, w_angle=0.5)
 
@@ -208,3 +214,30 @@ def test_remaining_path_gradient_is_the_path_direction():
         jnp.array([0.01, 0.001, -0.05])
     )
     np.testing.assert_allclose(np.asarray(g), [-1.0, 0.0, 0.0], atol=1e-4)
+
+
+def test_aim_misalignment_against_hand_angles():
+    """The aim point is ``clip(radii * radius[k], lo, hi)`` along the path past the tip's
+    projection, around corners; the misalignment is the angle from the tip's direction
+    to it, worked by hand on the three-branch path."""
+    lines, num = _three_branch_path(), jnp.int32(3)
+    radius = jnp.array([0.008, 0.004, 0.002, 0.002], jnp.float32)
+
+    def mis(tip, direction, k):
+        return float(aim_misalignment(lines, num, radius, jnp.int32(k), jnp.array(tip),
+                                      jnp.array(direction, jnp.float32), 4.0, 0.005, 0.02))
+
+    # On the first branch's axis, 20 mm down it: 4 x 8 mm clips to 20 mm, aim at z = -40 mm.
+    assert mis([0, 0, -0.02], [0, 0, -1], 0) == pytest.approx(0.0, abs=1e-3)
+    assert mis([0, 0, -0.02], [1, 0, 0], 0) == pytest.approx(math.pi / 2, abs=1e-3)
+    # 2 mm off the axis, pointing down it: atan(2 / 20).
+    assert mis([0.002, 0, -0.02], [0, 0, -1], 0) == pytest.approx(math.atan(0.1), abs=1e-3)
+    # 10 mm above the first junction, on branch 0 (20 mm ahead): the aim is 10 mm
+    # along x past the corner, at 45 degrees from straight down.
+    assert mis([0, 0, -0.04], [0, 0, -1], 0) == pytest.approx(math.pi / 4, abs=1e-3)
+    # On branch 1 (4 x 4 mm = 16 mm ahead), 10 mm along x: the aim is still on it,
+    # straight ahead; 20 mm along x it lies 6 mm past the second corner, at
+    # (0.03, 0, -0.056) from (0.02, 0, -0.05).
+    assert mis([0.01, 0, -0.05], [1, 0, 0], 1) == pytest.approx(0.0, abs=1e-3)
+    want = math.atan2(0.006, 0.01)
+    assert mis([0.02, 0, -0.05], [1, 0, 0], 1) == pytest.approx(want, abs=1e-3)
