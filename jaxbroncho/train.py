@@ -104,6 +104,9 @@ def parse(argv=None):
                     help="weight of the tip's turn towards the path ahead, 1/rad: its "
                          "angle to the path point a few radii ahead before a step less "
                          "after it (default 0)")
+    ap.add_argument("--sheath-bend-max", type=float, default=None, metavar="RAD",
+                    help="the robot's limit on the sheath's total bend, rad (default: the "
+                         "robot's 1.57; the look-ahead explorer keeps to 0.65)")
     ap.add_argument("--break-penalty", type=float, default=None,
                     help="r_b, the reward of an exit: force, angle or off the path "
                          "(default -20)")
@@ -198,6 +201,8 @@ def build_config(args):
         top["w_off"] = args.w_off
     if args.w_aim is not None:
         top["w_aim"] = args.w_aim
+    if args.sheath_bend_max is not None:
+        top["sheath_bend_max"] = args.sheath_bend_max
     if args.break_penalty is not None:
         top["break_penalty"] = args.break_penalty
     if args.goal_reward is not None:

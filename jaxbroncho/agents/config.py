@@ -286,6 +286,11 @@ class TrainConfig:
       potential difference beside r_p; 0 = off, the paper's reward).
     w_aim: the env's ``w_aim`` (r_m, the tip's turn towards the path ahead,
       1/rad; a potential difference; 0 = off, the paper's reward).
+    sheath_bend_max: the robot's limit on the sheath's total bend [rad]
+      (``RobotConfig.sheath_bend_max``; 0 = the robot's default, 1.57). A
+      bend past it is a clipped no-op, which the action mask leaves out. The
+      look-ahead explorer caps its own at 0.65: a sheath bent 0.8 rad at the
+      hand-over sends the endoscope into the wall two junctions on in UL5.
     break_penalty, goal_reward: r_b on an exit (force, angle, off the path)
       and r_g on success (``EnvConfig``: -20 and +10; the paper gives none).
     mask_undo: the env's ``mask_undo`` (the action mask leaves out the
@@ -314,6 +319,7 @@ class TrainConfig:
     w_stall: float = 0.3
     w_off: float = 0.0
     w_aim: float = 0.0
+    sheath_bend_max: float = 0.0
     break_penalty: float = -20.0
     goal_reward: float = 10.0
     mask_undo: bool = False
@@ -340,6 +346,7 @@ class TrainConfig:
         check_number(c, "eval_trials", self.eval_trials, 1, 100_000, integer=True)
         check_number(c, "seed", self.seed, 0, 2**31 - 1, integer=True)
         check_number(c, "log_every", self.log_every, 1, 10**9, integer=True)
+        check_number(c, "sheath_bend_max", self.sheath_bend_max, 0.0, 3.0)
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -354,6 +361,10 @@ class TrainConfig:
                     goal_reward=self.goal_reward,
                     mask_undo=self.mask_undo, mask_revisit=self.mask_revisit,
                     prior=self.prior)
+
+    def robot_settings(self) -> dict:
+        """The ``physics.RobotConfig`` fields this run sets."""
+        return {"sheath_bend_max": self.sheath_bend_max} if self.sheath_bend_max else {}
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -55,9 +55,12 @@ def use_compilation_cache() -> None:
 def make_env(cfg: TrainConfig, airway=None, progress: bool = True):
     """The ``BronchoEnv`` of a config (the camera at ``cfg.image_size``); ``progress``:
     bars while its airway and fields bake."""
+    from jaxbroncho import physics
     from jaxbroncho.env import BronchoEnv, EnvConfig
 
-    return BronchoEnv(EnvConfig(**cfg.env_settings()), airway=airway, progress=progress)
+    robot = physics.RobotConfig(**cfg.robot_settings())
+    return BronchoEnv(EnvConfig(**cfg.env_settings()), airway=airway, robot=robot,
+                      progress=progress)
 
 
 def head_extras(cfg: TrainConfig) -> int:
