@@ -14,6 +14,7 @@ from jaxbroncho import train
 from jaxbroncho.agents import checkpoint as ckpt
 from jaxbroncho.agents.evaluation import Evaluator
 from jaxbroncho.agents.pipeline import make_agent
+from jaxbroncho.env import EnvConfig
 
 
 def test_pretraining_lowers_the_losses(pretrained, tiny_run):
@@ -242,5 +243,19 @@ def test_the_options_reach_the_config():
             plain.w_stall) == (0, 0.0, False, 0, 0.0)
     with pytest.raises(ValueError, match="mask_revisit"):
         train.build_config(train.parse(["--mask-revisit", "-1"]))
+    # The reward's shaping terms, its exit and goal values, the prior and the sheath's
+    # bend limit reach the env's and the robot's settings.
+    shaped = train.build_config(train.parse(
+        ["--w-off", "100", "--w-aim", "1", "--break-penalty", "-5", "--goal-reward", "30",
+         "--prior", "--sheath-bend-max", "0.65"]))
+    env = shaped.env_settings()
+    assert (env["w_off"], env["w_aim"], env["break_penalty"], env["goal_reward"],
+            env["prior"]) == (100.0, 1.0, -5.0, 30.0, True)
+    assert shaped.robot_settings() == {"sheath_bend_max": 0.65}
+    assert small.robot_settings() == {} and not small.env_settings()["prior"]
+    with pytest.raises(ValueError, match="sheath_bend_max"):
+        train.build_config(train.parse(["--sheath-bend-max", "-1"]))
+    with pytest.raises(ValueError, match="break_penalty"):
+        EnvConfig(**train.build_config(train.parse(["--break-penalty", "5"])).env_settings())
     with pytest.raises(ValueError, match="--bc-weight 0"):
         train.build_config(train.parse(["--fine-tune-encoder"]))
