@@ -107,6 +107,10 @@ def parse(argv=None):
     ap.add_argument("--sheath-bend-max", type=float, default=None, metavar="RAD",
                     help="the robot's limit on the sheath's total bend, rad (default: the "
                          "robot's 1.57; the look-ahead explorer keeps to 0.65)")
+    ap.add_argument("--endo-lead", type=float, default=None, metavar="M",
+                    help="before generation 3 the endoscope may lead the sheath by at most "
+                         "this, m: the action mask leaves out extending it further (a soft "
+                         "convenience prior; default 0 = off)")
     ap.add_argument("--break-penalty", type=float, default=None,
                     help="r_b, the reward of an exit: force, angle or off the path "
                          "(default -20)")
@@ -203,6 +207,8 @@ def build_config(args):
         top["w_aim"] = args.w_aim
     if args.sheath_bend_max is not None:
         top["sheath_bend_max"] = args.sheath_bend_max
+    if args.endo_lead is not None:
+        top["endo_lead"] = args.endo_lead
     if args.break_penalty is not None:
         top["break_penalty"] = args.break_penalty
     if args.goal_reward is not None:

@@ -286,6 +286,8 @@ class TrainConfig:
       potential difference beside r_p; 0 = off, the paper's reward).
     w_aim: the env's ``w_aim`` (r_m, the tip's turn towards the path ahead,
       1/rad; a potential difference; 0 = off, the paper's reward).
+    endo_lead: the env's ``endo_lead`` (the most the endoscope may lead the
+      sheath before generation 3, m; 0 = off, the paper's agent).
     sheath_bend_max: the robot's limit on the sheath's total bend [rad]
       (``RobotConfig.sheath_bend_max``; 0 = the robot's default, 1.57). A
       bend past it is a clipped no-op, which the action mask leaves out. The
@@ -320,6 +322,7 @@ class TrainConfig:
     w_off: float = 0.0
     w_aim: float = 0.0
     sheath_bend_max: float = 0.0
+    endo_lead: float = 0.0
     break_penalty: float = -20.0
     goal_reward: float = 10.0
     mask_undo: bool = False
@@ -360,7 +363,7 @@ class TrainConfig:
                     w_aim=self.w_aim, break_penalty=self.break_penalty,
                     goal_reward=self.goal_reward,
                     mask_undo=self.mask_undo, mask_revisit=self.mask_revisit,
-                    prior=self.prior)
+                    prior=self.prior, endo_lead=self.endo_lead)
 
     def robot_settings(self) -> dict:
         """The ``physics.RobotConfig`` fields this run sets."""

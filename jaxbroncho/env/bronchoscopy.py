@@ -200,7 +200,7 @@ class BronchoEnv(Env):
     # needs no new task table, grid, camera or fields.
     SETTINGS = ("w_distance", "w_angle", "w_progress", "w_off", "w_aim", "w_stall", "break_penalty",
                 "goal_reward", "success_radius", "max_actions", "force_exit", "angle_exit",
-                "path_exit", "proprio_scale", "prior", "mask_undo", "mask_revisit",
+                "path_exit", "proprio_scale", "prior", "endo_lead", "mask_undo", "mask_revisit",
                 "stiffness_jitter", "insertion_jitter", "bend_jitter")
 
     def with_settings(self, **changes) -> BronchoEnv:
@@ -470,7 +470,9 @@ class BronchoEnv(Env):
         ``mask_undo`` also the inverse of the last action that moved it; if
         that leaves none, the blocked ones count again), and with
         ``mask_revisit`` for one that would return to a recently visited
-        actuation (``revisits``; dropped first if that leaves none). Under ``prior`` an action
+        actuation (``revisits``; dropped first if that leaves none), and with
+        ``endo_lead`` for extending the endoscope further than that past its
+        initial extension before generation 3. Under ``prior`` an action
         is judged by the action it is mapped to. The observation's
         ``action_mask``; a policy may use it to leave spent actions out
         (``PPOConfig.mask_actions``).
@@ -480,6 +482,13 @@ class BronchoEnv(Env):
         free = moves & ~es.blocked
         fresh = free & ~self.revisits(model, es, targets)
         moves = jnp.where(jnp.any(fresh), fresh, jnp.where(jnp.any(free), free, moves))
+        if self.config.endo_lead:
+            # Before the prior's hand-over the endoscope leads the sheath by at
+            # most endo_lead: further forward moves are the sheath's.
+            lead = es.robot.actuation.extension - self.robot_config.extension_init
+            held = (es.k < PRIOR_GENERATION) & (lead >= self.config.endo_lead - 1e-6)
+            led = moves & ~(held & (jnp.arange(NUM_ACTIONS) == SHEATH_ACTIONS))
+            moves = jnp.where(jnp.any(led), led, moves)
         if self.config.prior:
             moves = moves[self.apply_prior(es, jnp.arange(NUM_ACTIONS))]
         return moves

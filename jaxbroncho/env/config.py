@@ -89,6 +89,13 @@ class EnvConfig:
       prior: the paper's convenience prior: sheath actions only before
         generation 3, endoscope actions only from generation 3 on (an action of
         the other tube is mapped to the same action of the allowed one).
+      endo_lead: the most the endoscope may lead the sheath before generation 3
+        (the prior's hand-over): the ``action_mask`` leaves out extending the
+        endoscope further past its initial extension, so forward moves there
+        are the sheath's [m; 0 = off, the default]. A softer form of the
+        prior, as clinicians drive the sheath first (docs/agents.md): a
+        policy free to extend the endoscope first ran out of its 120 mm
+        before the upper lobe's turns in UL5.
       mask_undo: the observation's ``action_mask`` also leaves out the inverse
         of the last action that moved the robot (a bend back by the same
         step, a retraction after an insertion) until another action moves it,
@@ -140,6 +147,7 @@ class EnvConfig:
     n_backbone: int = 16
     proprio_scale: float = 0.1
     prior: bool = False
+    endo_lead: float = 0.0
     mask_undo: bool = False
     mask_revisit: int = 0
     stiffness_jitter: float = 0.0
@@ -192,6 +200,7 @@ class EnvConfig:
         if not isinstance(self.mask_undo, bool):
             raise ValueError(f"EnvConfig.mask_undo must be a bool, got {self.mask_undo!r}")
         check_number(c, "mask_revisit", self.mask_revisit, 0, 64, integer=True)
+        check_number(c, "endo_lead", self.endo_lead, 0.0, 0.2)
         check_number(c, "stiffness_jitter", self.stiffness_jitter, 0.0, 0.9)
         # 10 mm: the default robot's insertion_init (20 mm) less insertion_min.
         check_number(c, "insertion_jitter", self.insertion_jitter, 0.0, 1e-2)
