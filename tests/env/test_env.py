@@ -447,6 +447,29 @@ def test_observed_action_mask(env, jitted, first_state, prior_env):
     assert np.asarray(prior.action_mask(model, deep)).all()
 
 
+def test_endo_lead_leaves_the_endoscope_extension_out_before_generation_3(env, first_state):
+    """With ``endo_lead`` the mask leaves out extending the endoscope (6) once it leads
+    the sheath by that much past its initial extension, only before generation 3; the
+    sheath's insertion (0) stays in."""
+    lead = env.with_settings(endo_lead=0.03)
+    es = first_state.pipeline_state
+    model = env.robot_model(es.stiffness)
+    act = es.robot.actuation
+
+    def mask(extension, k):
+        state = es.replace(k=jnp.int32(k), robot=es.robot.replace(actuation=act.replace(
+            extension=jnp.float32(env.robot_config.extension_init + extension))))
+        return np.asarray(lead.action_mask(model, state))
+
+    assert mask(0.029, 0)[6] and mask(0.029, 2)[6]
+    assert not mask(0.030, 0)[6] and not mask(0.05, 2)[6] and mask(0.05, 2)[0]
+    assert mask(0.05, 3)[6]  # from generation 3 the endoscope leads
+    assert np.asarray(env.action_mask(model, es.replace(robot=es.robot.replace(
+        actuation=act.replace(extension=jnp.float32(0.05)))))).all()  # off by default
+    with pytest.raises(ValueError, match="endo_lead"):
+        EnvConfig(endo_lead=-0.01)
+
+
 def test_restart_keeps_the_robot_and_starts_the_counters_afresh(env, jitted, first_state):
     """``restart``: a running state as a new episode's first (robot, frames, branch
     kept; actions, travel, forces, exit and reward zeroed; ``restarted`` in the
