@@ -181,8 +181,10 @@ def plot_curves(csv_path: Path, out: Path, title: str) -> None:
     if panels == 3:
         axes[2].plot(x, branch, ".-")
         axes[2].set_ylabel("path branch reached at the end")
+    steps = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1e3:g}k" if v else "0")
     for ax in axes:
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(steps)  # 100k, not a run of six-digit labels
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
