@@ -27,7 +27,9 @@ from jaxbroncho.agents.config import FUSIONS, MODALITIES, PRESETS, RESTART_SOURC
 
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="small", choices=PRESETS, help="preset (default small)")
+    ap.add_argument("--config", default="small", choices=PRESETS,
+                    help="preset (default small; rl: the same sizes, learning from the "
+                         "reward alone)")
     ap.add_argument("--task", default="UL5", help="UL5, UR5, LL5, LOBE:GEN[:RULE] or random")
     ap.add_argument("--case", default="default", help="airway case")
     ap.add_argument("--stage", default="all", choices=("all", "encoder", "1", "2", "3", "eval"))

@@ -15,7 +15,7 @@ from jaxbroncho.checks import check_number
 
 FUSIONS = ("cross_attention", "concat", "sum")
 MODALITIES = ("both", "vision", "proprio")  # "vision": w/o P; "proprio": w/o V
-PRESETS = ("small", "paper", "tiny")
+PRESETS = ("small", "rl", "paper", "tiny")
 RESTART_SOURCES = ("running", "explorer")
 
 
@@ -389,6 +389,17 @@ def preset(name: str, **changes) -> TrainConfig:
             w_stall=0.05, mask_undo=True, mask_revisit=16,
             ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=400_000,
                           c2=0.001, bc_trials=64, bc_weight=1.0))
+    elif name == "rl":
+        # The small preset's sizes and masks, learning from the reward alone (no
+        # imitation): the progress reward shaped by the approach to the path and
+        # the turn towards it, a -5 exit, the sheath bend capped at 0.65 rad,
+        # training episodes cut at 200 actions, 600k steps. Its LL5 run reached
+        # 100% greedy; on UL5 and UR5 it stays short of the target (docs/agents.md).
+        cfg = TrainConfig(
+            preset="rl", w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
+            w_aim=1.0, break_penalty=-5.0, sheath_bend_max=0.65,
+            ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=600_000,
+                          c2=0.001, episode_actions=200))
     elif name == "paper":
         cfg = TrainConfig(
             preset="paper", image_size=128, eval_trials=80,

@@ -252,6 +252,13 @@ def test_the_options_reach_the_config():
     assert (env["w_off"], env["w_aim"], env["break_penalty"], env["goal_reward"],
             env["prior"]) == (100.0, 1.0, -5.0, 30.0, True)
     assert shaped.robot_settings() == {"sheath_bend_max": 0.65}
+    # The rl preset: the small preset's sizes and masks, no imitation, the shaped reward.
+    rl = train.build_config(train.parse(["--config", "rl"]))
+    assert (rl.preset, rl.ppo.bc_trials, rl.ppo.bc_weight, rl.w_off, rl.w_aim,
+            rl.break_penalty, rl.ppo.episode_actions, rl.ppo.total_env_steps,
+            rl.image_size, rl.mask_revisit) == ("rl", 0, 0.0, 100.0, 1.0, -5.0, 200, 600_000,
+                                                small.image_size, 16)
+    assert rl.robot_settings() == {"sheath_bend_max": 0.65}
     assert small.robot_settings() == {} and not small.env_settings()["prior"]
     with pytest.raises(ValueError, match="sheath_bend_max"):
         train.build_config(train.parse(["--sheath-bend-max", "-1"]))
