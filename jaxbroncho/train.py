@@ -153,18 +153,22 @@ def build_config(args):
 
     cfg = preset(args.config)
     enc, ppo, top = {}, {}, {"task": args.task, "case": args.case}
-    if args.fusion:
-        enc["fusion"] = args.fusion
-    if args.modality:
-        enc["modality"] = args.modality
-    if args.steps is not None:
-        ppo["total_env_steps"] = args.steps
-    if args.envs is not None:
-        ppo["num_envs"] = args.envs
-    if args.lr is not None:
-        ppo["lr"] = args.lr
-    if args.entropy is not None:
-        ppo["c2"] = args.entropy
+    # Options copied as they are, where given: (field, argument) per config part.
+    given = {
+        "enc": (("fusion", "fusion"), ("modality", "modality")),
+        "ppo": (("total_env_steps", "steps"), ("num_envs", "envs"), ("lr", "lr"),
+                ("c2", "entropy"), ("restart_share", "restart_share"),
+                ("restart_source", "restart_source"), ("episode_actions", "episode_actions"),
+                ("bc_trials", "bc_warm_start"), ("bc_epochs", "bc_epochs"),
+                ("bc_weight", "bc_weight")),
+        "top": tuple((name, name) for name in (
+            "seed", "log_every", "max_actions", "w_progress", "w_stall", "w_distance",
+            "mask_undo", "mask_revisit", "w_off", "w_aim", "sheath_bend_max", "endo_lead",
+            "break_penalty", "goal_reward", "prior")) + (("eval_trials", "trials"),),
+    }
+    for part, pairs in zip((enc, ppo, top), given.values(), strict=True):
+        part.update({field: getattr(args, arg) for field, arg in pairs
+                     if getattr(args, arg) is not None})
     if args.freeze_encoder:
         ppo["freeze_encoder"] = True
     if args.fine_tune_encoder:
@@ -173,52 +177,8 @@ def build_config(args):
         ppo["mask_actions"] = False
     if args.no_head_proprio:
         ppo["head_proprio"] = False
-    if args.restart_share is not None:
-        ppo["restart_share"] = args.restart_share
-    if args.restart_source is not None:
-        ppo["restart_source"] = args.restart_source
-    if args.episode_actions is not None:
-        ppo["episode_actions"] = args.episode_actions
-    if args.bc_warm_start is not None:
-        ppo["bc_trials"] = args.bc_warm_start
-    if args.bc_epochs is not None:
-        ppo["bc_epochs"] = args.bc_epochs
-    if args.bc_weight is not None:
-        ppo["bc_weight"] = args.bc_weight
-    elif args.bc_warm_start == 0:
+    if args.bc_weight is None and args.bc_warm_start == 0:
         ppo["bc_weight"] = 0.0  # no demonstrations, so no DAPG term (the preset's 1.0)
-    if args.seed is not None:
-        top["seed"] = args.seed
-    if args.log_every is not None:
-        top["log_every"] = args.log_every
-    if args.max_actions is not None:
-        top["max_actions"] = args.max_actions
-    if args.w_progress is not None:
-        top["w_progress"] = args.w_progress
-    if args.w_stall is not None:
-        top["w_stall"] = args.w_stall
-    if args.w_distance is not None:
-        top["w_distance"] = args.w_distance
-    if args.mask_undo is not None:
-        top["mask_undo"] = args.mask_undo
-    if args.mask_revisit is not None:
-        top["mask_revisit"] = args.mask_revisit
-    if args.w_off is not None:
-        top["w_off"] = args.w_off
-    if args.w_aim is not None:
-        top["w_aim"] = args.w_aim
-    if args.sheath_bend_max is not None:
-        top["sheath_bend_max"] = args.sheath_bend_max
-    if args.endo_lead is not None:
-        top["endo_lead"] = args.endo_lead
-    if args.break_penalty is not None:
-        top["break_penalty"] = args.break_penalty
-    if args.goal_reward is not None:
-        top["goal_reward"] = args.goal_reward
-    if args.prior is not None:
-        top["prior"] = args.prior
-    if args.trials is not None:
-        top["eval_trials"] = args.trials
     pre = {}
     if args.recordings:
         from jaxbroncho.viewer.recording import Recording
