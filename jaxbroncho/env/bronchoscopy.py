@@ -384,17 +384,24 @@ class BronchoEnv(Env):
             cfg, tip, robot_dir, branch_dir, t.ends[es.task, k], t.target[es.task], f_now,
             path_dist, progress,
         )
-        # The approach to the path: its distance before the step less after.
-        terms["r_o"] = (locate(tip_before, lines, num, es.k)[1] - path_dist).astype(reward.dtype)
-        reward = reward + cfg.w_off * terms["r_o"]
-        # The aim: how much nearer the tip's direction turned to the path ahead.
-        radius = t.radius[es.task]
-        aim = (AIM_RADII, AIM_MIN, AIM_MAX)
-        terms["r_m"] = (
-            aim_misalignment(lines, num, radius, es.k, tip_before, rot_before[:, 2], *aim)
-            - aim_misalignment(lines, num, radius, k, tip, rot[:, 2], *aim)
-        ).astype(reward.dtype)
-        reward = reward + cfg.w_aim * terms["r_m"]
+        # The approach to the path (its distance before the step less after) and
+        # the aim (how much nearer the tip's direction turned to the path ahead),
+        # computed only where weighted: the config is static, and the default
+        # step's program stays as small as before they existed.
+        zero = jnp.zeros((), reward.dtype)
+        terms["r_o"] = terms["r_m"] = zero
+        if cfg.w_off:
+            terms["r_o"] = (locate(tip_before, lines, num, es.k)[1] - path_dist).astype(
+                reward.dtype)
+            reward = reward + cfg.w_off * terms["r_o"]
+        if cfg.w_aim:
+            radius = t.radius[es.task]
+            aim = (AIM_RADII, AIM_MIN, AIM_MAX)
+            terms["r_m"] = (
+                aim_misalignment(lines, num, radius, es.k, tip_before, rot_before[:, 2], *aim)
+                - aim_misalignment(lines, num, radius, k, tip, rot[:, 2], *aim)
+            ).astype(reward.dtype)
+            reward = reward + cfg.w_aim * terms["r_m"]
         # The stall cost: the actuators stalled at their force limit against the wall.
         terms["r_s"] = -robot.stalled.astype(reward.dtype)
         reward = reward + cfg.w_stall * terms["r_s"]
