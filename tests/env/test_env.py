@@ -456,10 +456,13 @@ def test_endo_lead_leaves_the_endoscope_extension_out_before_generation_3(env, f
     model = env.robot_model(es.stiffness)
     act = es.robot.actuation
 
+    @jax.jit  # one compilation for the seven masks below, not each one op by op
+    def lead_mask(extension, k):
+        return lead.action_mask(model, es.replace(k=k, robot=es.robot.replace(
+            actuation=act.replace(extension=env.robot_config.extension_init + extension))))
+
     def mask(extension, k):
-        state = es.replace(k=jnp.int32(k), robot=es.robot.replace(actuation=act.replace(
-            extension=jnp.float32(env.robot_config.extension_init + extension))))
-        return np.asarray(lead.action_mask(model, state))
+        return np.asarray(lead_mask(jnp.float32(extension), jnp.int32(k)))
 
     assert mask(0.029, 0)[6] and mask(0.029, 2)[6]
     assert not mask(0.030, 0)[6] and not mask(0.05, 2)[6] and mask(0.05, 2)[0]
