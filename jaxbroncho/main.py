@@ -5,9 +5,11 @@ picture, mesh and morphometry report under ``out/``, then drives the robot
 towards the UL5 target with the scripted explorer (replanning failed trials
 from the hand-over, ``--replan``) and writes a video of the first attempt of
 trial 0 and the paper's metrics. Last it trains the BronchoCopilot agent (all three
-stages, the small preset) on a generation-3 target with a budget that fits about 20
-minutes on two cores, evaluates it and writes its video, learning curve and metrics
-under ``out/agent/``.
+stages) on a generation-3 target with a budget that fits about 20 minutes on two cores,
+evaluates it and writes its video, learning curve and metrics under ``out/agent/``.
+That short budget takes the ``bc`` preset's imitation warm start: from the reward
+alone (the ``small`` preset, ``train``'s default) 100k steps of LLL:3 reached the
+target in 90% of sampled trials and in no greedy one (docs/log/agents.md).
 """
 
 from __future__ import annotations
@@ -82,10 +84,11 @@ def main(argv=None) -> None:
         print(f"[3/3] agent: the staged encoder and PPO on {args.train_task}, "
               f"{args.train_steps} env steps, then {args.eval_trials} evaluation trials")
         video_agent = out / "agent" / f"{args.train_task.lower().replace(':', '_')}.gif"
-        # 32 environments: the small preset's 64 would make 30k steps 14 updates;
-        # 16 demonstrations of the short generation-3 path, not the preset's 64.
-        argv_train = ["--task", args.train_task, "--case", args.case, "--steps",
-                      str(args.train_steps), "--envs", "32", "--bc-warm-start", "16",
+        # The bc preset (imitation, then RL with the DAPG term) on 32 environments:
+        # 64 would make 30k steps 14 updates; 16 demonstrations of the short
+        # generation-3 path, not the preset's 64.
+        argv_train = ["--config", "bc", "--task", args.train_task, "--case", args.case,
+                      "--steps", str(args.train_steps), "--envs", "32", "--bc-warm-start", "16",
                       "--trials", str(args.eval_trials),
                       "--logdir", str(out / "agent"), "--out", str(video_agent)]
         agent = train.run(train.parse(argv_train))

@@ -28,8 +28,9 @@ from jaxbroncho.agents.config import FUSIONS, MODALITIES, PRESETS, RESTART_SOURC
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="small", choices=PRESETS,
-                    help="preset (default small; rl: the same sizes, learning from the "
-                         "reward alone)")
+                    help="preset (default small: learning from the reward, with start states "
+                         "along scripted explorer episodes; rl: the same without them; bc: "
+                         "the small sizes with an imitation warm start and DAPG)")
     ap.add_argument("--task", default="UL5", help="UL5, UR5, LL5, LOBE:GEN[:RULE] or random")
     ap.add_argument("--case", default="default", help="airway case")
     ap.add_argument("--stage", default="all", choices=("all", "encoder", "1", "2", "3", "eval"))
@@ -38,7 +39,7 @@ def parse(argv=None):
                     help="continue the PPO run checkpointed under --logdir exactly")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None,
-                    help="PPO budget in env steps (small: 400,000)")
+                    help="PPO budget in env steps (small: 600,000)")
     ap.add_argument("--envs", type=int, default=None, help="parallel PPO environments (small: 64)")
     ap.add_argument("--log-every", type=int, default=None,
                     help="PPO updates between logged scalars and checkpoints (small: 5)")
@@ -64,31 +65,32 @@ def parse(argv=None):
                          "paper's (default: also the backbone and the actuation)")
     ap.add_argument("--restart-share", type=float, default=None,
                     help="share of the envs whose next episode starts from a copy of a "
-                         "running one, spread over the path branches (a curriculum; 0 = off)")
+                         "running one, spread over the path branches (a curriculum; small: "
+                         "0.25; 0 = off)")
     ap.add_argument("--restart-source", choices=RESTART_SOURCES, default=None,
-                    help="what restarts copy: the running episodes (default) or the states "
-                         "along scripted explorer episodes (a reverse curriculum; reported "
-                         "apart, as it uses the reference path)")
+                    help="what restarts copy: the running episodes or the states along "
+                         "scripted explorer episodes (a reverse curriculum: their states, "
+                         "none of their actions; they use the reference path; small: explorer)")
     ap.add_argument("--episode-actions", type=int, default=None,
-                    help="truncate training episodes after this many actions (default: "
-                         "--max-actions; evaluation keeps --max-actions)")
+                    help="truncate training episodes after this many actions (small: 200; "
+                         "otherwise --max-actions; evaluation keeps --max-actions)")
     ap.add_argument("--bc-warm-start", type=int, default=None, metavar="N",
                     help="before PPO, clone the actions of the successful ones of N scripted "
-                         "explorer episodes into the actor (not the paper's; the small preset: "
+                         "explorer episodes into the actor (not the paper's; the bc preset: "
                          "64; 0 = off, the paper's)")
     ap.add_argument("--bc-epochs", type=int, default=None,
                     help="passes of the warm start over the demonstrations (default 200)")
     ap.add_argument("--bc-weight", type=float, default=None,
                     help="keep imitating during PPO: the demonstrations' cross-entropy, at "
                          "this weight times 0.99 per update, joins the PPO loss (DAPG; "
-                         "needs --bc-warm-start and a frozen encoder; small: 1.0, 0 with "
+                         "needs --bc-warm-start and a frozen encoder; bc: 1.0, 0 with "
                          "--bc-warm-start 0; 0 = off)")
     ap.add_argument("--w-progress", type=float, default=None,
                     help="weight of the path-progress reward, 1/m (default 100; 0 with "
                          "--w-distance 1 is the paper's reward)")
     ap.add_argument("--w-stall", type=float, default=None,
-                    help="cost of a step whose actuators stalled on the wall (small: 0.05, "
-                         "otherwise 0.3; 0 is the paper's reward)")
+                    help="cost of a step whose actuators stalled on the wall (small, rl, bc: "
+                         "0.05, otherwise 0.3; 0 is the paper's reward)")
     ap.add_argument("--mask-undo", action=argparse.BooleanOptionalAction, default=None,
                     help="the action mask also leaves out the inverse of the last action "
                          "that moved the robot, so a greedy policy cannot loop on an action "
@@ -101,21 +103,21 @@ def parse(argv=None):
     ap.add_argument("--w-off", type=float, default=None,
                     help="weight of the approach to the path, 1/m: the tip's distance from "
                          "the path before a step less after it, so leaving the path into a "
-                         "wrong branch costs at once (default 0)")
+                         "wrong branch costs at once (small, rl: 100; otherwise 0)")
     ap.add_argument("--w-aim", type=float, default=None,
                     help="weight of the tip's turn towards the path ahead, 1/rad: its "
                          "angle to the path point a few radii ahead before a step less "
-                         "after it (default 0)")
+                         "after it (small, rl: 1; otherwise 0)")
     ap.add_argument("--sheath-bend-max", type=float, default=None, metavar="RAD",
-                    help="the robot's limit on the sheath's total bend, rad (default: the "
-                         "robot's 1.57; the look-ahead explorer keeps to 0.65)")
+                    help="the robot's limit on the sheath's total bend, rad (small, rl: 0.65, "
+                         "where the look-ahead explorer keeps it; otherwise the robot's 1.57)")
     ap.add_argument("--endo-lead", type=float, default=None, metavar="M",
                     help="before generation 3 the endoscope may lead the sheath by at most "
                          "this, m: the action mask leaves out extending it further (a soft "
-                         "convenience prior; default 0 = off)")
+                         "convenience prior; small: 0.03; otherwise 0 = off)")
     ap.add_argument("--break-penalty", type=float, default=None,
                     help="r_b, the reward of an exit: force, angle or off the path "
-                         "(default -20)")
+                         "(small, rl: -5; otherwise -20)")
     ap.add_argument("--goal-reward", type=float, default=None,
                     help="r_g, the reward of reaching the target (default 10)")
     ap.add_argument("--prior", action=argparse.BooleanOptionalAction, default=None,

@@ -147,9 +147,11 @@ def run_pair(task: str, method: str, args) -> dict:
     else:
         run = task_dir / method
         _share_inputs(task_dir, run)
-        # --quick logs every update (20 points a curve for fig4_curves.py, not 4).
-        quick = (["--steps", "20000", "--envs", "32", "--bc-warm-start", "8", "--log-every", "1"]
-                 if args.quick else [])
+        # --quick logs every update (20 points a curve for fig4_curves.py, not 4), with
+        # the bc preset's imitation warm start: the reward alone does not reach a target
+        # in 20,000 steps.
+        quick = (["--config", "bc", "--steps", "20000", "--envs", "32", "--bc-warm-start", "8",
+                  "--log-every", "1"] if args.quick else [])
         # One trial in train's own evaluation: the table's is the seeds' below.
         trained = _module("jaxbroncho.train", ["--task", task, "--logdir", str(run), "--trials",
                                                "1", *quick, *VARIANTS[method]], log)

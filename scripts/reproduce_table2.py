@@ -73,10 +73,10 @@ def parse(argv=None):
                     help="a train run folder whose encoder/ is transferred (default: "
                          "train --stage encoder on the default case's UL5 into ROOT/encoder)")
     ap.add_argument("--steps", type=int, default=None,
-                    help="PPO env steps per pair (the small preset's 400,000; --quick 20,000)")
+                    help="PPO env steps per pair (the small preset's 600,000; --quick 20,000)")
     ap.add_argument("--quick", action="store_true",
-                    help="a reduced run: 20,000 PPO steps on 32 envs, 8 demonstrations, "
-                         "8 trials; checks the pipeline, not the paper's claim")
+                    help="a reduced run: 20,000 PPO steps on 32 envs, the bc preset with 8 "
+                         "demonstrations, 8 trials; checks the pipeline, not the paper's claim")
     run_arguments(ap, "table2", seeds=1)
     args = ap.parse_args(argv)
     run_defaults(args, "table2", seeds=1)
@@ -98,7 +98,10 @@ def parse(argv=None):
 def budget(args) -> list[str]:
     """The train arguments of a pair's PPO budget."""
     out = ["--steps", str(args.steps)] if args.steps is not None else []
-    return out + (["--envs", "32", "--bc-warm-start", "8"] if args.quick else [])
+    # --quick: the bc preset's imitation warm start, as the reward alone does not
+    # reach a target in 20,000 steps.
+    return out + (["--config", "bc", "--envs", "32", "--bc-warm-start", "8"] if args.quick
+                  else [])
 
 
 def source_encoder(args) -> Path:

@@ -15,7 +15,7 @@ from jaxbroncho.checks import check_number
 
 FUSIONS = ("cross_attention", "concat", "sum")
 MODALITIES = ("both", "vision", "proprio")  # "vision": w/o P; "proprio": w/o V
-PRESETS = ("small", "rl", "paper", "tiny")
+PRESETS = ("small", "rl", "bc", "paper", "tiny")
 RESTART_SOURCES = ("running", "explorer")
 
 
@@ -375,31 +375,40 @@ class TrainConfig:
 
 def preset(name: str, **changes) -> TrainConfig:
     """The named preset with ``changes`` applied (``ValueError`` for an unknown name)."""
-    if name == "small":
-        # The encoder frozen in stage III: fine-tuning it through the CNN made an
-        # update 2.5x slower on two cores (docs/agents.md), more than the budget.
-        # From the reward alone PPO has not reached a target on two cores'
-        # budget (docs/agents.md), so the small preset warm-starts the actor
-        # on 64 scripted explorer episodes and keeps imitating them (DAPG),
-        # with the stall cost at 0.05, c2 0.001 and the undo and revisit masks:
-        # the recipe that reached UL5 (not the paper's; --bc-warm-start 0
-        # --bc-weight 0 --w-stall 0 --entropy 0.01 --no-mask-undo --mask-revisit 0
-        # is closer to it).
+    if name in ("small", "rl"):
+        # Learning from the reward alone (no action imitated), sized for two
+        # cores: the encoder frozen in stage III (fine-tuning it through the CNN
+        # made an update 2.5x slower, docs/agents.md); the progress reward shaped
+        # by the tip's approach to the path (w_off) and its turn towards it
+        # (w_aim); a -5 exit; the sheath bend capped at 0.65 rad; the endoscope
+        # leading the sheath by at most 30 mm before generation 3; the stall
+        # cost, the undo and revisit masks; training episodes cut at 200
+        # actions; 600k steps. Each answers a failure diagnosed in a reward-only
+        # run (docs/log/agents.md, 2026-12-24). ``small`` also starts a quarter
+        # of the training episodes from states along 8 scripted explorer
+        # episodes (a reverse curriculum: their states, none of their actions),
+        # which took UL5 from 0% to 93.75%; ``rl`` does without them (LL5 100%,
+        # the upper lobes 0%). The endoscope's lead is the one setting the
+        # tasks disagree on: UR5 needs --endo-lead 0.02 (93.75%; 0% at 0.03,
+        # where its sheath stops short of the turn), UL5 0.03 (at 0.02 it does
+        # not reach path branch 3).
+        small = name == "small"
         cfg = TrainConfig(
-            w_stall=0.05, mask_undo=True, mask_revisit=16,
+            preset=name, w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
+            w_aim=1.0, break_penalty=-5.0, sheath_bend_max=0.65,
+            endo_lead=0.03 if small else 0.0,
+            ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=600_000,
+                          c2=0.001, episode_actions=200, restart_share=0.25 if small else 0.0,
+                          restart_source="explorer" if small else "running"))
+    elif name == "bc":
+        # The imitation recipe, reported apart: the actor warm-started on 64
+        # scripted explorer episodes, which it keeps imitating (DAPG), with the
+        # stall cost at 0.05, c2 0.001 and the undo and revisit masks (UL5
+        # 98.75%, UR5 87.5%, LL5 75% greedy; docs/agents.md).
+        cfg = TrainConfig(
+            preset="bc", w_stall=0.05, mask_undo=True, mask_revisit=16,
             ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=400_000,
                           c2=0.001, bc_trials=64, bc_weight=1.0))
-    elif name == "rl":
-        # The small preset's sizes and masks, learning from the reward alone (no
-        # imitation): the progress reward shaped by the approach to the path and
-        # the turn towards it, a -5 exit, the sheath bend capped at 0.65 rad,
-        # training episodes cut at 200 actions, 600k steps. Its LL5 run reached
-        # 100% greedy; on UL5 and UR5 it stays short of the target (docs/agents.md).
-        cfg = TrainConfig(
-            preset="rl", w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
-            w_aim=1.0, break_penalty=-5.0, sheath_bend_max=0.65,
-            ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=600_000,
-                          c2=0.001, episode_actions=200))
     elif name == "paper":
         cfg = TrainConfig(
             preset="paper", image_size=128, eval_trials=80,

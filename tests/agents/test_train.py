@@ -233,12 +233,26 @@ def test_the_options_reach_the_config():
             p.restart_share) == (8, 1e-4, 0.0, 16, 5, 100, 0.25)
     with pytest.raises(ValueError, match="bc_trials"):
         train.build_config(train.parse(["--bc-warm-start", "-2"]))
-    # The small preset's recipe, and the way back to the paper's form.
+    # The small preset learns from the reward: no imitation, the shaped reward, the
+    # robot's and the mask's limits, start states along explorer episodes.
     small = train.build_config(train.parse([]))
-    assert (small.ppo.bc_trials, small.ppo.bc_weight, small.mask_undo, small.mask_revisit,
-            small.w_stall, small.ppo.c2) == (64, 1.0, True, 16, 0.05, 0.001)
+    assert (small.preset, small.ppo.bc_trials, small.ppo.bc_weight, small.mask_undo,
+            small.mask_revisit, small.w_stall, small.ppo.c2, small.w_off, small.w_aim,
+            small.break_penalty, small.endo_lead, small.ppo.episode_actions,
+            small.ppo.total_env_steps, small.ppo.restart_share, small.ppo.restart_source) == (
+        "small", 0, 0.0, True, 16, 0.05, 0.001, 100.0, 1.0, -5.0, 0.03, 200, 600_000, 0.25,
+        "explorer")
+    assert small.robot_settings() == {"sheath_bend_max": 0.65}
+    # The bc preset: the same sizes with the imitation recipe, and the way back to the
+    # paper's form.
+    bc = train.build_config(train.parse(["--config", "bc"]))
+    assert (bc.preset, bc.ppo.bc_trials, bc.ppo.bc_weight, bc.mask_undo, bc.mask_revisit,
+            bc.w_stall, bc.ppo.c2, bc.w_off, bc.ppo.restart_share, bc.image_size) == (
+        "bc", 64, 1.0, True, 16, 0.05, 0.001, 0.0, 0.0, small.image_size)
+    assert bc.robot_settings() == {} and not bc.env_settings()["prior"]
     plain = train.build_config(train.parse(
-        ["--bc-warm-start", "0", "--no-mask-undo", "--mask-revisit", "0", "--w-stall", "0"]))
+        ["--config", "bc", "--bc-warm-start", "0", "--no-mask-undo", "--mask-revisit", "0",
+         "--w-stall", "0"]))
     assert (plain.ppo.bc_trials, plain.ppo.bc_weight, plain.mask_undo, plain.mask_revisit,
             plain.w_stall) == (0, 0.0, False, 0, 0.0)
     with pytest.raises(ValueError, match="mask_revisit"):
@@ -252,17 +266,14 @@ def test_the_options_reach_the_config():
     assert (env["w_off"], env["w_aim"], env["break_penalty"], env["goal_reward"],
             env["prior"]) == (100.0, 1.0, -5.0, 30.0, True)
     assert shaped.robot_settings() == {"sheath_bend_max": 0.65}
-    # The rl preset: the small preset's sizes and masks, no imitation, the shaped reward.
+    # The rl preset: the small preset without the explorer's start states.
     rl = train.build_config(train.parse(["--config", "rl"]))
-    assert (rl.preset, rl.ppo.bc_trials, rl.ppo.bc_weight, rl.w_off, rl.w_aim,
-            rl.break_penalty, rl.ppo.episode_actions, rl.ppo.total_env_steps,
-            rl.image_size, rl.mask_revisit) == ("rl", 0, 0.0, 100.0, 1.0, -5.0, 200, 600_000,
-                                                small.image_size, 16)
-    assert rl.robot_settings() == {"sheath_bend_max": 0.65}
-    assert small.robot_settings() == {} and not small.env_settings()["prior"]
+    assert rl.replace(preset="small", endo_lead=0.03, ppo=dataclasses.replace(
+        rl.ppo, restart_share=0.25, restart_source="explorer")) == small
+    assert (rl.ppo.restart_share, rl.endo_lead) == (0.0, 0.0)
     with pytest.raises(ValueError, match="sheath_bend_max"):
         train.build_config(train.parse(["--sheath-bend-max", "-1"]))
     with pytest.raises(ValueError, match="break_penalty"):
         EnvConfig(**train.build_config(train.parse(["--break-penalty", "5"])).env_settings())
     with pytest.raises(ValueError, match="--bc-weight 0"):
-        train.build_config(train.parse(["--fine-tune-encoder"]))
+        train.build_config(train.parse(["--config", "bc", "--fine-tune-encoder"]))
