@@ -3,7 +3,7 @@
 airways -> physics -> render -> env -> agents: this layer trains and runs
 policies in the env and is the only one that knows of networks.
 
-* ``config``: typed presets (small, paper, tiny) of every stage.
+* ``config``: typed presets (small, rl, bc, paper, tiny) of every stage.
 * ``networks``: CNN + LSTM visual model, proprio autoencoder, fusion, actor-critic.
 * ``data``: the stage I dataset collected by noisy scripted explorers.
 * ``pretrain``: stages I and II (reconstruction losses).

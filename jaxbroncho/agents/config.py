@@ -1,10 +1,13 @@
 """Typed configuration of the BronchoCopilot agent and its three training stages.
 
 Frozen dataclasses validated once at construction (``ValueError`` naming the
-field). Presets: ``small`` (the 2-core CPU default), ``paper`` (the paper's
-sizes: ResNet34-sized encoder, 5 x 256 actor and critic, ~30,000 images) and
-``tiny`` (tests). Knows nothing of the environment's internals: the env part
-is only the settings ``train`` passes to ``EnvConfig``.
+field). Presets: ``small`` (the 2-core CPU default, learning from the reward
+with start states along scripted explorer episodes), ``rl`` (the same without
+them), ``bc`` (the small sizes with an imitation warm start and DAPG),
+``paper`` (the paper's sizes: ResNet34-sized encoder, 5 x 256 actor and
+critic, ~30,000 images) and ``tiny`` (tests). Knows nothing of the
+environment's internals: the env part is only the settings ``train`` passes to
+``EnvConfig``.
 """
 
 from __future__ import annotations
