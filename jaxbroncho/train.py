@@ -156,19 +156,19 @@ def build_config(args):
     cfg = preset(args.config)
     enc, ppo, top = {}, {}, {"task": args.task, "case": args.case}
     # Options copied as they are, where given: (field, argument) per config part.
-    given = {
-        "enc": (("fusion", "fusion"), ("modality", "modality")),
-        "ppo": (("total_env_steps", "steps"), ("num_envs", "envs"), ("lr", "lr"),
-                ("c2", "entropy"), ("restart_share", "restart_share"),
-                ("restart_source", "restart_source"), ("episode_actions", "episode_actions"),
-                ("bc_trials", "bc_warm_start"), ("bc_epochs", "bc_epochs"),
-                ("bc_weight", "bc_weight")),
-        "top": tuple((name, name) for name in (
+    given = (
+        (enc, (("fusion", "fusion"), ("modality", "modality"))),
+        (ppo, (("total_env_steps", "steps"), ("num_envs", "envs"), ("lr", "lr"),
+               ("c2", "entropy"), ("restart_share", "restart_share"),
+               ("restart_source", "restart_source"), ("episode_actions", "episode_actions"),
+               ("bc_trials", "bc_warm_start"), ("bc_epochs", "bc_epochs"),
+               ("bc_weight", "bc_weight"))),
+        (top, tuple((name, name) for name in (
             "seed", "log_every", "max_actions", "w_progress", "w_stall", "w_distance",
             "mask_undo", "mask_revisit", "w_off", "w_aim", "sheath_bend_max", "endo_lead",
-            "break_penalty", "goal_reward", "prior")) + (("eval_trials", "trials"),),
-    }
-    for part, pairs in zip((enc, ppo, top), given.values(), strict=True):
+            "break_penalty", "goal_reward", "prior")) + (("eval_trials", "trials"),)),
+    )
+    for part, pairs in given:
         part.update({field: getattr(args, arg) for field, arg in pairs
                      if getattr(args, arg) is not None})
     if args.freeze_encoder:

@@ -395,14 +395,14 @@ def preset(name: str, **changes) -> TrainConfig:
         # tasks disagree on: UR5 needs --endo-lead 0.02 (93.75%; 0% at 0.03,
         # where its sheath stops short of the turn), UL5 0.03 (at 0.02 it does
         # not reach path branch 3).
-        small = name == "small"
         cfg = TrainConfig(
-            preset=name, w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
+            preset="rl", w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
             w_aim=1.0, break_penalty=-5.0, sheath_bend_max=0.65,
-            endo_lead=0.03 if small else 0.0,
             ppo=PPOConfig(freeze_encoder=True, num_envs=64, total_env_steps=600_000,
-                          c2=0.001, episode_actions=200, restart_share=0.25 if small else 0.0,
-                          restart_source="explorer" if small else "running"))
+                          c2=0.001, episode_actions=200))
+        if name == "small":
+            cfg = dataclasses.replace(cfg, preset="small", endo_lead=0.03, ppo=dataclasses.replace(
+                cfg.ppo, restart_share=0.25, restart_source="explorer"))
     elif name == "bc":
         # The imitation recipe, reported apart: the actor warm-started on 64
         # scripted explorer episodes, which it keeps imitating (DAPG), with the
