@@ -49,8 +49,9 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
       of these states alone (LAPACK ``getrf`` per matrix), the solver's
       before ``Chain.solve``;
     - ``chain_solve``: the same systems solved from their generators
-      (``newton.Chain.solve``, O(N) elimination and one refinement step, as
-      the solver does it now).
+      (``newton.Chain.solve``, O(N) elimination with
+      ``newton.DIRECTION_REFINE`` refinement steps, as a Newton direction
+      is solved).
 
     Medians of ``repeats`` calls damp the noise of a shared machine (10%
     between runs is common) without removing it. The differences mean
@@ -116,7 +117,8 @@ def physics_stages(model, grid, states, actions, entry, entry_dir, repeats: int 
     chains, rhs = jax.jit(jax.vmap(system))(states, actions)
     mats = jax.jit(jax.vmap(lambda ch: ch.damped(newton.MU_START)))(chains)
     t_lu = timed(jnp.linalg.solve, mats, rhs.reshape(batch, -1))
-    t_chain = timed(lambda ch, b: ch.solve(newton.MU_START, b), chains, rhs)
+    t_chain = timed(lambda ch, b: ch.solve(newton.MU_START, b, refine=newton.DIRECTION_REFINE),
+                    chains, rhs)
     return {
         "batch": batch,
         "step": t_step,

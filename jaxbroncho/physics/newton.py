@@ -18,9 +18,10 @@ together they are rank 6 above and below the diagonal, so the matrix is
 semiseparable, ``Chain``). A Marquardt damping (mu diag, adapted per
 iteration) handles indefinite Jacobians (buckling); the system is solved
 from the generators by block elimination along the chain, from the tip back
-with 2x2 Schur pivots and one step of iterative refinement
-(``Chain.solve``: O(N) per iteration, no dense matrix, no LAPACK call,
-whose batched kernels deadlock XLA's thread pool when two run at once).
+with 2x2 Schur pivots and no refinement (an inexact Newton direction,
+``DIRECTION_REFINE``; ``Chain.solve``: O(N) per iteration, no dense matrix,
+no LAPACK call, whose batched kernels deadlock XLA's thread pool when two
+run at once).
 Steps are capped per joint and taken by a two-point line search (the full
 step, and the step to just past the first new contact,
 ``predicted_gap``, or 0.2): the longer that lowers the total potential
@@ -42,6 +43,15 @@ from jaxbroncho.physics.wall import gaps
 
 _ALPHAS = (1.0, 0.2)  # line search: full step; the last is replaced by a contact onset
 MU_MIN, MU_START, MU_MAX = 1e-4, 1e-2, 1e4  # Marquardt damping (relative to the diagonal)
+# Refinement steps of the chain solve for a Newton (and warm-start) direction:
+# none. Newton evaluates the residual exactly at every iterate, so the
+# elimination's rounding error (relative residual ~1e-6-1e-3) only perturbs the
+# path, not the root; on random rollouts the iteration counts and shapes equal
+# the refined solve's to within the solver's own rounding noise
+# (docs/log/physics.md, 2026-12-24), at a third less solve time. The implicit
+# gradient (``solver.equilibrium``) still refines once: there the solve's
+# error is the gradient's.
+DIRECTION_REFINE = 0
 
 
 def _suffix(x):
@@ -381,7 +391,7 @@ class Problem:
         model = self.model
         ch = jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
                       ev.w, model.contact_stiffness)
-        d = ch.solve(mu, -ev.r)
+        d = ch.solve(mu, -ev.r, refine=DIRECTION_REFINE)  # inexact Newton (see DIRECTION_REFINE)
         d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
         big = jnp.max(jnp.abs(d))
         return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))

@@ -38,6 +38,7 @@ from jaxbroncho.physics import rod
 from jaxbroncho.physics.actuation import Actuation
 from jaxbroncho.physics.config import RobotModel
 from jaxbroncho.physics.newton import (
+    DIRECTION_REFINE,
     MU_MIN,
     MU_START,
     Eval,
@@ -130,7 +131,7 @@ def _search_start(model, grid, state, entry, base, tip_force):
     def rate(active):
         ch = jacobian(lay_prev, ev_p.kin, active, ev_p.phi, ev_p.normal,
                       (ev_p.dn, ev_p.dphi), ev_p.w, kc)
-        v = ch.solve(MU_MIN, -ev_t.r)
+        v = ch.solve(MU_MIN, -ev_t.r, refine=DIRECTION_REFINE)
         v = jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
         return v, predicted_gap(ev_p.kin, ev_t.phi, ev_p.dphi, v)
 

@@ -93,12 +93,16 @@ def test_chain_solve_matches_dense_on_real_jacobians(tube):
     for mu in (newton.MU_MIN, newton.MU_START):
         mats = jax.jit(jax.vmap(lambda c, mu=mu: c.damped(mu)))(chains)
         dense = jax.jit(jax.vmap(jnp.linalg.solve))(mats, rhs.reshape(4, -1)).reshape(rhs.shape)
-        fast = jax.jit(jax.vmap(lambda c, v, mu=mu: c.solve(mu, v)))(chains, rhs)
-        assert _rel(fast, dense) < 1e-3
         b = np.asarray(rhs, np.float64).reshape(4, -1)
-        res = np.einsum("bij,bj->bi", np.asarray(mats, np.float64),
-                        np.asarray(fast, np.float64).reshape(4, -1)) - b
-        assert np.max(np.linalg.norm(res, axis=1) / np.linalg.norm(b, axis=1)) < 1e-4
+        # Refined once (the implicit gradient's solve) and as a Newton direction
+        # is solved (newton.DIRECTION_REFINE, unrefined: 1.4e-6 measured).
+        for refine in (1, newton.DIRECTION_REFINE):
+            fast = jax.jit(jax.vmap(lambda c, v, mu=mu, n=refine: c.solve(mu, v, refine=n)))(
+                chains, rhs)
+            assert _rel(fast, dense) < 1e-3
+            res = np.einsum("bij,bj->bi", np.asarray(mats, np.float64),
+                            np.asarray(fast, np.float64).reshape(4, -1)) - b
+            assert np.max(np.linalg.norm(res, axis=1) / np.linalg.norm(b, axis=1)) < 1e-4
 
 
 def _lapack_calls(text):
