@@ -53,6 +53,10 @@ PAPER_NA_TL = {"UL5": (223, 0.96), "UR5": (289, 0.95), "LL5": (270, 1.01)}
 COLUMNS = ("method", "task", "sr", "sr_std", "na", "tl", "f_max", "f_avg")
 # Shared by the variants of a task (the stage I dataset, the demonstrations).
 SHARED = ("dataset.npz", "dataset.json", "demos.npz", "demos.json")
+# --quick's train arguments, both tables: the bc preset's imitation warm start
+# (the reward alone does not reach a target in 20,000 steps) on 32 envs with 8
+# demonstrations.
+QUICK_TRAIN = ("--config", "bc", "--envs", "32", "--bc-warm-start", "8")
 
 
 def run_arguments(ap: argparse.ArgumentParser, table: str, seeds: int) -> None:
@@ -147,11 +151,8 @@ def run_pair(task: str, method: str, args) -> dict:
     else:
         run = task_dir / method
         _share_inputs(task_dir, run)
-        # --quick logs every update (20 points a curve for fig4_curves.py, not 4), with
-        # the bc preset's imitation warm start: the reward alone does not reach a target
-        # in 20,000 steps.
-        quick = (["--config", "bc", "--steps", "20000", "--envs", "32", "--bc-warm-start", "8",
-                  "--log-every", "1"] if args.quick else [])
+        # --quick logs every update (20 points a curve for fig4_curves.py, not 4).
+        quick = ([*QUICK_TRAIN, "--steps", "20000", "--log-every", "1"] if args.quick else [])
         # One trial in train's own evaluation: the table's is the seeds' below.
         trained = _module("jaxbroncho.train", ["--task", task, "--logdir", str(run), "--trials",
                                                "1", *quick, *VARIANTS[method]], log)

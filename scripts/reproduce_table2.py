@@ -46,6 +46,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reproduce_table1 import (  # noqa: E402  (the same subprocess contract and arguments)
+    QUICK_TRAIN,
     _fmt,
     _module,
     run_arguments,
@@ -98,10 +99,7 @@ def parse(argv=None):
 def budget(args) -> list[str]:
     """The train arguments of a pair's PPO budget."""
     out = ["--steps", str(args.steps)] if args.steps is not None else []
-    # --quick: the bc preset's imitation warm start, as the reward alone does not
-    # reach a target in 20,000 steps.
-    return out + (["--config", "bc", "--envs", "32", "--bc-warm-start", "8"] if args.quick
-                  else [])
+    return out + (list(QUICK_TRAIN) if args.quick else [])
 
 
 def source_encoder(args) -> Path:

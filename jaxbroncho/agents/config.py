@@ -383,18 +383,18 @@ def preset(name: str, **changes) -> TrainConfig:
         # cores: the encoder frozen in stage III (fine-tuning it through the CNN
         # made an update 2.5x slower, docs/agents.md); the progress reward shaped
         # by the tip's approach to the path (w_off) and its turn towards it
-        # (w_aim); a -5 exit; the sheath bend capped at 0.65 rad; the endoscope
-        # leading the sheath by at most 30 mm before generation 3; the stall
+        # (w_aim); a -5 exit; the sheath bend capped at 0.65 rad; the stall
         # cost, the undo and revisit masks; training episodes cut at 200
         # actions; 600k steps. Each answers a failure diagnosed in a reward-only
-        # run (docs/log/agents.md, 2026-12-24). ``small`` also starts a quarter
-        # of the training episodes from states along 8 scripted explorer
-        # episodes (a reverse curriculum: their states, none of their actions),
-        # which took UL5 from 0% to 93.75%; ``rl`` does without them (LL5 100%,
-        # the upper lobes 0%). The endoscope's lead is the one setting the
-        # tasks disagree on: UR5 needs --endo-lead 0.02 (93.75%; 0% at 0.03,
-        # where its sheath stops short of the turn), UL5 0.03 (at 0.02 it does
-        # not reach path branch 3).
+        # run (docs/log/agents.md, 2026-12-24). ``small`` also caps the
+        # endoscope's lead on the sheath at 30 mm before generation 3 and starts
+        # a quarter of the training episodes from states along 8 scripted
+        # explorer episodes (a reverse curriculum: their states, none of their
+        # actions), which took UL5 from 0% to 93.75%; ``rl`` does without both
+        # (LL5 100%, the upper lobes 0%). The lead is the one setting the tasks
+        # disagree on: UR5 reaches 98.75% at --endo-lead 0.025 (93.75% at 0.02;
+        # 0% at 0.03, where its sheath stops short of the turn), UL5 93.75% at
+        # 0.03 (80% at 0.025; at 0.02 it does not reach path branch 3).
         cfg = TrainConfig(
             preset="rl", w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
             w_aim=1.0, break_penalty=-5.0, sheath_bend_max=0.65,

@@ -94,8 +94,8 @@ def test_chain_solve_matches_dense_on_real_jacobians(tube):
         mats = jax.jit(jax.vmap(lambda c, mu=mu: c.damped(mu)))(chains)
         dense = jax.jit(jax.vmap(jnp.linalg.solve))(mats, rhs.reshape(4, -1)).reshape(rhs.shape)
         b = np.asarray(rhs, np.float64).reshape(4, -1)
-        # Refined once (the implicit gradient's solve) and as a Newton direction
-        # is solved (newton.DIRECTION_REFINE, unrefined: 1.4e-6 measured).
+        # Refined once (as the implicit gradient's solve refines) and as a Newton
+        # direction is solved (newton.DIRECTION_REFINE, unrefined: 1.4e-6 measured).
         for refine in (1, newton.DIRECTION_REFINE):
             fast = jax.jit(jax.vmap(lambda c, v, mu=mu, n=refine: c.solve(mu, v, refine=n)))(
                 chains, rhs)
