@@ -15,6 +15,7 @@ from jaxbroncho.airways.sdf import (
     combine_grids,
     grid_distance,
     grid_distance_and_gradient,
+    pad_grids,
 )
 from jaxbroncho.airways.tasks import NAMED_TASKS, ReferencePath, TaskSpec, task_spec
 from jaxbroncho.airways.tree import AirwayTree
@@ -38,6 +39,7 @@ __all__ = [
     "get_case",
     "grid_distance",
     "grid_distance_and_gradient",
+    "pad_grids",
     "task_spec",
     "tree_capsules",
 ]

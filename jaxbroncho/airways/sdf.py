@@ -338,6 +338,48 @@ def combine_grids(grids, gap: int = 1) -> tuple[SDFGrid, np.ndarray]:
     return grid, np.stack(shifts)
 
 
+def pad_grids(grids) -> list[SDFGrid]:
+    """The grids with their arrays padded to common shapes (numpy, not traced).
+
+    A compiled program is specialised to its arguments' shapes, so a jitted
+    step compiled for one grid compiles again for another of other shapes.
+    Padded, grids of different anatomies share one compiled program: the
+    table gets empty coarse bricks past its far corner (the origin stays),
+    the subtable and the pool unused rows. The field is unchanged inside each
+    grid's box; a point past the far corner reads ``far`` instead of the
+    clamped edge brick, which a bake leaves empty (``far`` too).
+
+    Args:
+      grids: K >= 1 ``SDFGrid`` with the same sample dtype.
+    Returns:
+      the K grids, each with the largest table extent per axis, subtable
+      rows and pool size of all of them.
+    Raises:
+      ValueError: no grids, or sample dtypes that differ.
+    """
+    grids = list(grids)
+    if not grids:
+        raise ValueError("pad_grids needs at least one grid")
+    if len({g.pool.dtype for g in grids}) > 1:
+        raise ValueError(f"pad_grids: the grids store {[str(g.pool.dtype) for g in grids]}; "
+                         "bake them with one dtype")
+    shape = np.max([g.table.shape for g in grids], axis=0)
+    n_sub = max(g.subtable.shape[0] for g in grids)
+    n_pool = max(g.pool.size for g in grids)
+    out = []
+    for g in grids:
+        t = np.asarray(g.table)
+        table = np.full(shape, -1, np.int32)
+        table[: t.shape[0], : t.shape[1], : t.shape[2]] = t
+        sub = np.zeros((n_sub,) + g.subtable.shape[1:], np.int32)
+        sub[: g.subtable.shape[0]] = np.asarray(g.subtable)
+        pool = np.full(n_pool, np.asarray(g.far), g.pool.dtype)
+        pool[: g.pool.size] = np.asarray(g.pool)
+        out.append(g.replace(table=jnp.asarray(table), subtable=jnp.asarray(sub),
+                             pool=jnp.asarray(pool)))
+    return out
+
+
 # --------------------------------------------------------------------------
 # Baking (numpy, once per airway; not traced)
 # --------------------------------------------------------------------------

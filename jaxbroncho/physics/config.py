@@ -180,7 +180,10 @@ class RobotModel:
       contact_stiffness: () N/m; force_limit: () N (stall threshold).
       tol: () absolute residual tolerance, N m; rtol: () relative.
       max_rotation: () rad.
-      n_sheath, n_endo, max_iters, trial_iters: static ints.
+      trial_iters: () float, a count (``RobotConfig.trial_iters``): an array
+        rather than a static int, so that models differing only in it share
+        their compiled programs.
+      n_sheath, n_endo, max_iters: static ints.
     """
 
     EI_sheath: jax.Array
@@ -201,12 +204,12 @@ class RobotModel:
     tol: jax.Array
     rtol: jax.Array
     max_rotation: jax.Array
+    trial_iters: jax.Array
     # No defaults: ``make_model`` sets them from the ``RobotConfig``, the one
     # place that owns them.
     n_sheath: int = struct.field(pytree_node=False)
     n_endo: int = struct.field(pytree_node=False)
     max_iters: int = struct.field(pytree_node=False)
-    trial_iters: int = struct.field(pytree_node=False)
 
     @property
     def n_elements(self) -> int:
@@ -247,10 +250,10 @@ def make_model(config: RobotConfig, dtype=jnp.float32) -> RobotModel:
         tol=a(c.tol),
         rtol=a(c.rtol),
         max_rotation=a(c.max_rotation),
+        trial_iters=a(c.trial_iters),
         n_sheath=c.n_sheath,
         n_endo=c.n_endo,
         max_iters=c.max_iters,
-        trial_iters=c.trial_iters,
     )
 
 

@@ -216,19 +216,21 @@ def force_summary(force: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.max(force), jnp.sum(force) / jnp.maximum(n, 1)
 
 
-def free_space_grid(dtype=jnp.float32) -> SDFGrid:
+def free_space_grid(dtype=jnp.float32, like: SDFGrid | None = None) -> SDFGrid:
     """An SDF grid with no lumen bricks: every point reads ``far`` = -1 m (all lumen).
 
     For validation without walls. Built from a one-brick empty capsule bake so
-    it follows whatever layout ``bake_capsules`` produces.
+    it follows whatever layout ``bake_capsules`` produces; or, given ``like``,
+    with that grid's array shapes (its table emptied), so that a program
+    compiled for ``like`` runs in free space without compiling again.
     """
-    import numpy as np
-
     from jaxbroncho.airways.sdf import Capsules, bake_capsules
 
-    caps = Capsules(a=np.zeros((1, 1, 3)), b=np.asarray([[[0.0, 0.0, -1e-3]]]),
-                    ra=np.full((1, 1), 1e-3), rb=np.full((1, 1), 1e-3), k=np.full((1,), 1e-4))
     with jax.ensure_compile_time_eval():
-        grid = bake_capsules(caps, spacing=1e-3, band=2e-3, progress=False)  # a one-brick bake
-        table = -np.ones(np.asarray(grid.table).shape, np.int32)
-        return grid.replace(table=jnp.asarray(table), far=jnp.asarray(-1.0, dtype))
+        if like is None:
+            caps = Capsules(a=np.zeros((1, 1, 3)), b=np.asarray([[[0.0, 0.0, -1e-3]]]),
+                            ra=np.full((1, 1), 1e-3), rb=np.full((1, 1), 1e-3),
+                            k=np.full((1,), 1e-4))
+            like = bake_capsules(caps, spacing=1e-3, band=2e-3, progress=False)  # one brick
+        table = -np.ones(np.asarray(like.table).shape, np.int32)
+        return like.replace(table=jnp.asarray(table), far=jnp.asarray(-1.0, dtype))

@@ -14,6 +14,7 @@ from jaxbroncho.airways import (
     combine_grids,
     grid_distance,
     grid_distance_and_gradient,
+    pad_grids,
 )
 from jaxbroncho.airways.checks import grid_error_samples, grid_max_error
 from jaxbroncho.airways.sdf import BRICK
@@ -139,6 +140,30 @@ def test_combined_grids_read_each_anatomy_at_its_shift():
         combine_grids([tube, finer])
     with pytest.raises(ValueError, match="at least one"):
         combine_grids([])
+
+
+def test_padded_grids_share_shapes_and_read_as_before():
+    """``pad_grids``: one set of array shapes (so one compiled program), the same field
+    at every point of each grid's own box and beyond it; mixed dtypes are refused."""
+    short = bake_capsules(straight_tube(length=20e-3), spacing=0.5e-3, band=2e-3)
+    wide = bake_capsules(straight_tube(radius=6e-3), spacing=0.5e-3, band=2e-3)
+    padded = pad_grids([short, wide])
+    shapes = [jax.tree.map(np.shape, g) for g in padded]
+    assert shapes[0] == shapes[1]
+    assert padded[0].table.shape == tuple(np.maximum(short.table.shape, wide.table.shape))
+    look = jax.jit(jax.vmap(grid_distance_and_gradient, (None, 0)))
+    rng = np.random.default_rng(1)
+    p = jnp.asarray(rng.uniform([-0.02, -0.02, -0.06], [0.02, 0.02, 0.01], (3000, 3)),
+                    jnp.float32)
+    for g, q in zip((short, wide), padded, strict=True):
+        (d0, g0), (d1, g1) = look(g, p), look(q, p)
+        assert np.mean(np.asarray(d0) < 0) > 0.005  # some samples in the lumen
+        np.testing.assert_array_equal(np.asarray(d1), np.asarray(d0))
+        np.testing.assert_array_equal(np.asarray(g1), np.asarray(g0))
+    with pytest.raises(ValueError, match="at least one"):
+        pad_grids([])
+    with pytest.raises(ValueError, match="dtype"):
+        pad_grids([short, short.replace(pool=short.pool.astype(jnp.float16))])
 
 
 def test_grid_cache_saves_through_a_temporary_of_its_own(small_airway, tmp_path, monkeypatch):

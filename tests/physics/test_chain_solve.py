@@ -5,20 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbroncho.airways.sdf import Capsules, bake_capsules
 from jaxbroncho.physics import RobotConfig, init_state, make_model, newton, rod, solve, step
 
 ENTRY = jnp.zeros(3)
 DOWN = jnp.asarray([0.0, 0.0, -1.0])
 TINY = RobotConfig(n_sheath=8, n_endo=4)
-
-
-@pytest.fixture(scope="module")
-def tube():
-    """Straight tube of radius 5 mm down -z, 12 cm long."""
-    caps = Capsules(a=np.asarray([[[0.0, 0.0, 0.01]]]), b=np.asarray([[[0.0, 0.0, -0.12]]]),
-                    ra=np.full((1, 1), 5e-3), rb=np.full((1, 1), 5e-3), k=np.full((1,), 1e-3))
-    return bake_capsules(caps, spacing=0.5e-3, band=3e-3)
 
 
 def _random_chain(key, n=16, r=9):

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbroncho.airways.sdf import Capsules, bake_capsules
 from jaxbroncho.physics import (
     ACTION_NAMES,
     Actuation,
@@ -15,7 +14,6 @@ from jaxbroncho.physics import (
     apply_actuation,
     backbone,
     contact_force_max,
-    free_space_grid,
     init_state,
     make_model,
     solve,
@@ -28,24 +26,15 @@ from jaxbroncho.physics import (
 ENTRY = jnp.zeros(3)
 DOWN = jnp.asarray([0.0, 0.0, -1.0])
 TINY = RobotConfig(n_sheath=8, n_endo=4)
-
-
-@pytest.fixture(scope="module")
-def tube():
-    """Straight tube of radius 5 mm down -z, 12 cm long."""
-    caps = Capsules(a=np.asarray([[[0.0, 0.0, 0.01]]]), b=np.asarray([[[0.0, 0.0, -0.12]]]),
-                    ra=np.full((1, 1), 5e-3), rb=np.full((1, 1), 5e-3), k=np.full((1,), 1e-3))
-    return bake_capsules(caps, spacing=0.5e-3, band=3e-3)
-
-
-@pytest.fixture(scope="module")
-def bent():
-    return validate.bent_tube_grid()
+NO_LOAD = jnp.zeros(3)  # N: solve's tip force, always passed, so that every call shares one program
 
 
 def _act(ins, sb, ext, eb):
-    return Actuation(jnp.asarray(ins), jnp.asarray(sb, jnp.float32), jnp.asarray(ext),
-                     jnp.asarray(eb, jnp.float32))
+    """An ``Actuation`` of float32 arrays (not weakly typed, so a state holding it has the
+    types ``apply_actuation`` gives and shares its compiled programs)."""
+    f = jnp.float32
+    return Actuation(jnp.asarray(ins, f), jnp.asarray(sb, f), jnp.asarray(ext, f),
+                     jnp.asarray(eb, f))
 
 
 def test_config_validation():
@@ -63,10 +52,9 @@ def test_analytic_cases():
     assert validate.large_deflection_case() < 0.03
 
 
-def test_action_order_and_limits():
+def test_action_order_and_limits(free):
     model = make_model(TINY)
-    grid = free_space_grid()
-    s = jax.jit(init_state)(model, grid, ENTRY, DOWN)
+    s = jax.jit(init_state)(model, free, ENTRY, DOWN)
     assert len(ACTION_NAMES) == 12
     v0 = np.asarray(s.actuation.vector)
     for a, (slot, sign) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1)] * 2):
@@ -91,7 +79,7 @@ def test_action_order_and_limits():
     assert bool(s3.clipped)
 
 
-def test_action_moves_marks_the_actions_spent_at_a_limit():
+def test_action_moves_marks_the_actions_spent_at_a_limit(free):
     """``action_moves`` by hand at three actuations, and cross-checked with what
     ``apply_action`` does: an action is spent exactly when it moves the
     actuation by less than a quarter of its step."""
@@ -120,7 +108,7 @@ def test_action_moves_marks_the_actions_spent_at_a_limit():
     v[1] = TINY.sheath_bend_max
     m = moves(v)
     assert not m[2] and m[3] and m[4] and m[5]
-    s = jax.jit(init_state)(model, free_space_grid(), ENTRY, DOWN)  # as in the test above
+    s = jax.jit(init_state)(model, free, ENTRY, DOWN)  # as in the test above
     s = s.replace(actuation=Actuation.from_vector(jnp.asarray(v)))
     for a in range(12):
         moved = np.abs(np.asarray(apply_action(model, s, a).actuation.vector) - v)
@@ -128,12 +116,11 @@ def test_action_moves_marks_the_actions_spent_at_a_limit():
         assert (np.linalg.norm(moved) >= 0.25 * step) == m[a], a
 
 
-def test_tip_pose_backbone_and_bend_direction():
+def test_tip_pose_backbone_and_bend_direction(free):
     model = make_model(TINY)
-    grid = free_space_grid()
-    s = jax.jit(init_state)(model, grid, ENTRY, DOWN)
-    s = jax.jit(solve)(model, grid, apply_actuation(model, s, _act(0.06, [0, 0], 0.03, [0.8, 0])),
-                       ENTRY, DOWN)
+    s = jax.jit(init_state)(model, free, ENTRY, DOWN)
+    s = jax.jit(solve)(model, free, apply_actuation(model, s, _act(0.06, [0, 0], 0.03, [0.8, 0])),
+                       ENTRY, DOWN, NO_LOAD)
     pos, rot = tip_pose(model, s)
     assert bool(s.converged)
     assert float(pos[0]) > 0.0  # +xOz bend turns the tip towards local (= world) +x
@@ -208,23 +195,26 @@ def test_vmap_and_warm_start(tube):
     single = jax.jit(step)(model, tube, s0, 2, ENTRY, DOWN)
     np.testing.assert_allclose(np.asarray(out.nodes[1]), np.asarray(single.nodes), atol=1e-6)
     # Re-solving an equilibrium from itself takes no Newton iteration.
-    again = jax.jit(solve)(model, tube, single, ENTRY, DOWN)
+    again = jax.jit(solve)(model, tube, single, ENTRY, DOWN, NO_LOAD)
     assert int(again.iterations) == 0
 
 
-def test_grad_matches_finite_differences():
-    grid = free_space_grid()
+def test_grad_matches_finite_differences(free):
     model = make_model(TINY)
-    s0 = jax.jit(init_state)(model, grid, ENTRY, DOWN)
+    s0 = jax.jit(init_state)(model, free, ENTRY, DOWN)
+    load = jnp.asarray([0.0, 5e-3, 0.0])
+
+    def bent(bend):
+        return s0.replace(actuation=_act(0.05, [bend, 0.1], 0.02, [0.3, 0.0]))
 
     def tip_x(bend):
-        s = solve(model, grid, s0.replace(actuation=_act(0.05, [bend, 0.1], 0.02, [0.3, 0.0])),
-                  ENTRY, DOWN, jnp.asarray([0.0, 5e-3, 0.0]))
-        return s.nodes[-1, 0]
+        return solve(model, free, bent(bend), ENTRY, DOWN, load).nodes[-1, 0]
 
     g = jax.jit(jax.grad(tip_x))(0.4)
     h = 1e-3
-    fd = (jax.jit(tip_x)(0.4 + h) - jax.jit(tip_x)(0.4 - h)) / (2 * h)
+    # The differences from the one jitted solve the other tests share.
+    fd = (jax.jit(solve)(model, free, bent(0.4 + h), ENTRY, DOWN, load).nodes[-1, 0]
+          - jax.jit(solve)(model, free, bent(0.4 - h), ENTRY, DOWN, load).nodes[-1, 0]) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=2e-3)
 
 
