@@ -89,7 +89,8 @@ def script():
 # the physics files' jit(step) of the tiny robot in the straight tube). Units go
 # out heaviest first (--no-loadscope-reorder keeps this order), so no long file
 # starts last while the other worker idles; keep the list in the order of a fresh
-# clone's --durations (summed per unit; measured at 852775e on an AMD EPYC).
+# clone's wall times (summed per unit; JAXBRONCHO_COMPILE_LOG's per-test end
+# times at 398ce58 on an AMD EPYC, less the physics compiles 9308abb shares).
 GROUPS = {
     "tests/env/test_env.py": "env-session",
     "tests/env/test_explorer.py": "env-session",
@@ -100,9 +101,10 @@ GROUPS = {
     # (tests/agents/conftest.py: about 2 minutes, built once instead of twice).
     "tests/agents/test_train.py": "agents-run",
     "tests/agents/test_bc.py": "agents-run",
-    # The notebooks compile the analysis tests' sensitivity program and the planner
-    # tests' receding horizon (notebook 02's small mode is their env and settings):
-    # after them, on one worker, they load both from the persistent cache.
+    # The notebooks compile the analysis tests' sensitivity and identify_moduli
+    # programs and the planner tests' batched reset and receding horizon (notebook
+    # 02's small mode is their env and settings): after them, on one worker, they
+    # load these from the persistent cache.
     "tests/analysis/test_analysis.py": "analysis",
     "tests/analysis/test_planner.py": "analysis",
     "tests/test_notebooks.py": "analysis",
@@ -112,10 +114,10 @@ GROUPS = {
     "tests/viewer/test_browser.py": "viewer-session",
 }
 HEAVIEST_FIRST = [
-    "physics",
     "analysis",
     "agents-run",
     "env-session",
+    "physics",
     "tests/env/test_rollout.py",
     "tests/agents/test_agent_networks.py",
     "viewer-session",

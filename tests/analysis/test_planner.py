@@ -31,8 +31,9 @@ def env(small_airway):
 
 @pytest.fixture(scope="module")
 def starts(env):
-    """Four jittered reset states, batched."""
-    return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 4))
+    """Four jittered reset states, batched. (Raw uint32 keys, as notebook 02's
+    ``reset_keys``: the notebook then loads this batched reset from the persistent cache.)"""
+    return jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 4))
 
 
 def test_plan_cost_gradient_matches_finite_differences(env, starts):
