@@ -427,7 +427,9 @@ def preset(name: str, **changes) -> TrainConfig:
             log_every=1,
             encoder=EncoderConfig(channels=(8, 8), blocks=(1, 1), embed=16,
                                   proprio_hidden=(32,), heads=2),
-            pretrain=PretrainConfig(samples=64, collect_envs=8, episode_steps=8,
+            # collect_envs = eval_trials: the stage I collection's batched reset is
+            # the evaluation's program (compiled once, then the persistent cache's).
+            pretrain=PretrainConfig(samples=64, collect_envs=4, episode_steps=8,
                                     epochs_stage1=2, epochs_stage2=2, batch=16),
             ppo=PPOConfig(num_envs=4, rollout_steps=8, total_env_steps=64, epochs=2,
                           minibatches=2, hidden=32, layers=2),

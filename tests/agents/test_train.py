@@ -86,8 +86,8 @@ def test_resumed_run_is_bit_identical(pretrained, tiny_run, tmp_path):
 def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run, tmp_path):
     params, norm, _ = pretrained
     evaluate = Evaluator(tiny_run.env, tiny_run.agent)
-    s1, m1, _ = evaluate(params, norm, 3, greedy=True, progress=False)
-    s2, m2, trace = evaluate(params, norm, 3, greedy=True, progress=False, record=True)
+    s1, m1, _ = evaluate(params, norm, 4, greedy=True, progress=False)
+    s2, m2, trace = evaluate(params, norm, 4, greedy=True, progress=False, record=True)
     assert s1 == s2, "greedy evaluation is deterministic"
     # evaluate --track: trial 0's tip before each of its actions, and its task's path.
     from jaxbroncho.evaluate import save_track
@@ -100,15 +100,15 @@ def test_evaluation_reports_the_paper_metrics(pretrained, tiny_run, tmp_path):
     assert track["lines"].shape == (int(t.num[0]),) + t.lines.shape[2:]
     assert bool(track["success"]) == bool(m2["episode/success"][0] > 0)
     assert str(track["exit"]) in s2["exits"] and str(track["task"]) == tiny_run.cfg.task
-    s3, m3, _ = evaluate(params, norm, 3, greedy=False, progress=False)
-    assert s3["trials"] == 3 and sum(s3["exits"].values()) == 3
+    s3, m3, _ = evaluate(params, norm, 4, greedy=False, progress=False)
+    assert s3["trials"] == 4 and sum(s3["exits"].values()) == 4
     # Greedy and sampled share one compiled step (each compile is minutes at
     # the small size).
     assert evaluate._step._cache_size() == 1
-    assert s1["trials"] == 3 and 0.0 <= s1["success_rate"] <= 1.0
+    assert s1["trials"] == 4 and 0.0 <= s1["success_rate"] <= 1.0
     assert {"mean_actions", "tl", "f_max", "f_mean", "exits"} <= set(s1)
     assert np.all(m1["episode/actions"] <= tiny_run.cfg.max_actions)
-    assert sum(s1["exits"].values()) == 3 and "running" not in s1["exits"]
+    assert sum(s1["exits"].values()) == 4 and "running" not in s1["exits"]
     # The action shares count every step taken, so they sum to one over the 12.
     share = s3["action_share"]
     assert len(share) == 12 and sum(share.values()) == pytest.approx(1.0, abs=1e-3)
@@ -201,16 +201,18 @@ def test_restarts_from_policy_episodes(tiny_run):
     from jaxbroncho.env.wrappers import FIRST_PIPELINE_STATE, CachedAutoReset
 
     env = tiny_run.env
-    states, stats = explorer_starts(env, 3, jax.random.PRNGKey(0), progress=False,
+    # Four trials: the batched reset is the evaluation's and stage I's (the tiny
+    # preset's eval_trials and collect_envs), loaded from the persistent cache.
+    states, stats = explorer_starts(env, 4, jax.random.PRNGKey(0), progress=False,
                                     policy="random")
     n = stats["states"]
-    assert stats["trials"] == 3 and n == states.done.shape[0]
+    assert stats["trials"] == 4 and n == states.done.shape[0]
     # Each episode adds its states until it ends (at most max_actions each).
-    assert 3 <= n <= 3 * env.config.max_actions
+    assert 4 <= n <= 4 * env.config.max_actions
     assert np.all(np.asarray(states.pipeline_state.steps) == 0)
     assert np.all(np.asarray(states.pipeline_state.restarted))
     nodes = np.asarray(states.pipeline_state.robot.nodes)
-    assert len({a.tobytes() for a in nodes}) > 3  # the robot moved along the way
+    assert len({a.tobytes() for a in nodes}) > 4  # the robot moved along the way
     wrapped = CachedAutoReset(env)
     batch = wrapped.reset(jax.random.split(jax.random.PRNGKey(1), 4))
     # Jitted, as in the PPO update, with the host (numpy) states as constants.
