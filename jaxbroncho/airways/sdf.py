@@ -346,8 +346,10 @@ def pad_grids(grids) -> list[SDFGrid]:
     Padded, grids of different anatomies share one compiled program: the
     table gets empty coarse bricks past its far corner (the origin stays),
     the subtable and the pool unused rows. The field is unchanged inside each
-    grid's box; a point past the far corner reads ``far`` instead of the
-    clamped edge brick, which a bake leaves empty (``far`` too).
+    grid's box; a point past its far corner reads ``far`` instead of the
+    clamped edge brick's value: the same where that brick is empty, as a
+    capsule bake's margin leaves it (a volume bake of a segmentation can have
+    lumen at its edge, where the trachea leaves the scan).
 
     Args:
       grids: K >= 1 ``SDFGrid`` with the same sample dtype.
