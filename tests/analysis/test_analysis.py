@@ -4,8 +4,8 @@ differences, and identification of both Young's moduli from observed shapes.
 All in float64 (as ``physics.validate``'s gradient check) on the tiny robot of
 tests/physics. Compilation is what costs: two programs (``sensitivity`` and
 ``identify_moduli``), compiled once in module fixtures. The free-space grid is
-the tube's own grid with its lumen table emptied (how ``free_space_grid`` makes
-one), and the robots start from their unsolved rest shapes (``init_state``
+the tube's own grid with its lumen table emptied (``free_space_grid(like=tube)``),
+and the robots start from their unsolved rest shapes (``init_state``
 before its solve, which ``sensitivity`` does), so the same two programs serve
 the tube, free space and every start.
 """
@@ -27,6 +27,7 @@ from jaxbroncho.analysis import (
 from jaxbroncho.physics import (
     Actuation,
     RobotConfig,
+    free_space_grid,
     init_state,
     make_model,
     rod,
@@ -63,8 +64,7 @@ def sim():
                     ra=np.full((1, 1), 5e-3), rb=np.full((1, 1), 5e-3), k=np.full((1,), 1e-3))
     tube = bake_capsules(caps, spacing=0.5e-3, band=3e-3)
     with jax.enable_x64(True):
-        free = tube.replace(table=jnp.full_like(tube.table, -1),
-                            far=jnp.asarray(-1.0, tube.far.dtype))
+        free = free_space_grid(like=tube)
         model, entry, down = make_model(CFG, DT), jnp.zeros(3, DT), jnp.asarray([0, 0, -1.0], DT)
         shapes = jax.eval_shape(init_state, model, free, entry, down)  # traced, not compiled
         return dict(

@@ -204,17 +204,18 @@ def test_grad_matches_finite_differences(free):
     s0 = jax.jit(init_state)(model, free, ENTRY, DOWN)
     load = jnp.asarray([0.0, 5e-3, 0.0])
 
-    def bent(bend):
+    def commanded(bend):
         return s0.replace(actuation=_act(0.05, [bend, 0.1], 0.02, [0.3, 0.0]))
 
     def tip_x(bend):
-        return solve(model, free, bent(bend), ENTRY, DOWN, load).nodes[-1, 0]
+        return solve(model, free, commanded(bend), ENTRY, DOWN, load).nodes[-1, 0]
 
     g = jax.jit(jax.grad(tip_x))(0.4)
     h = 1e-3
     # The differences from the one jitted solve the other tests share.
-    fd = (jax.jit(solve)(model, free, bent(0.4 + h), ENTRY, DOWN, load).nodes[-1, 0]
-          - jax.jit(solve)(model, free, bent(0.4 - h), ENTRY, DOWN, load).nodes[-1, 0]) / (2 * h)
+    tip = [jax.jit(solve)(model, free, commanded(b), ENTRY, DOWN, load).nodes[-1, 0]
+           for b in (0.4 + h, 0.4 - h)]
+    fd = (tip[0] - tip[1]) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=2e-3)
 
 
