@@ -32,3 +32,20 @@ def check_number(owner: str, name: str, value, lo, hi, *, integer: bool = False,
     if not (above and below):
         left, right = "(" if lo_open else "[", ")" if hi_open else "]"
         raise ValueError(f"{owner}.{name} = {value!r} is out of range {left}{lo}, {hi}{right}")
+
+
+def all_finite(tree) -> bool:
+    """Whether every floating-point leaf of the pytree ``tree`` is finite (no NaN, no inf).
+
+    Checked on the host with NumPy: an eager ``jnp.all(jnp.isfinite(leaf))``
+    compiles two XLA programs for every new leaf shape (about 50 ms each on
+    the 2-core machine: 50 compiles and 2.6 s for the tiny agent's parameters
+    in tests/agents/test_train.py).
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    leaves = (np.asarray(x) for x in jax.tree.leaves(tree))
+    return all(bool(np.isfinite(a).all()) for a in leaves
+               if jnp.issubdtype(a.dtype, jnp.inexact))  # bfloat16 included

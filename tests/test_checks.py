@@ -53,3 +53,17 @@ def test_check_number_ranges_and_numpy_scalars():
         check_number("C", "x", 1.0, 0.0, 1.0, hi_open=True)
     with pytest.raises(ValueError, match=r"C\.n must be an int"):
         check_number("C", "n", np.float64(3.0), 1, 8, integer=True)
+
+
+def test_all_finite_checks_every_floating_leaf_on_the_host():
+    import jax.numpy as jnp
+
+    from jaxbroncho.checks import all_finite
+
+    tree = {"w": jnp.ones((3, 2)), "b": np.zeros(4, np.float32), "n": jnp.arange(3),
+            "h": jnp.ones(2, jnp.bfloat16)}
+    assert all_finite(tree) and all_finite({})
+    for leaf, bad in (("w", jnp.nan), ("b", np.inf), ("h", -jnp.inf)):
+        broken = dict(tree, **{leaf: jnp.asarray(tree[leaf]).at[0].set(bad)})
+        assert not all_finite(broken), leaf
+    assert all_finite(dict(tree, n=jnp.asarray([2**31 - 1])))  # integers have no NaN

@@ -39,7 +39,7 @@ import optax
 from flax import serialization, struct
 
 from jaxbroncho.agents.networks import frames_to_float, kaiming
-from jaxbroncho.checks import check_number
+from jaxbroncho.checks import all_finite, check_number
 
 DQN_ACTIONS = 6  # one tube's actions; the env's prior maps them to the allowed tube
 
@@ -278,7 +278,7 @@ def train_dqn(env, cfg: DQNConfig, seed: int = 0, progress: bool = True, log=Non
     bar.close()
     if window:
         curve.append(_row(ts, window))
-    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(ts.params)):
+    if not all_finite(ts.params):
         raise FloatingPointError("DQNN: the Q-network's parameters are not finite")
     return ts.params, curve
 

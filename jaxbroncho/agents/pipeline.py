@@ -33,6 +33,7 @@ from jaxbroncho.agents.config import TrainConfig
 from jaxbroncho.agents.data import Dataset, Normaliser, collect
 from jaxbroncho.agents.networks import Agent
 from jaxbroncho.agents.ppo import TrainState, make_optimizer, make_update
+from jaxbroncho.checks import all_finite
 
 STAGES = ("all", "1", "2", "3", "eval")
 
@@ -100,11 +101,6 @@ def _committed(ts: TrainState) -> TrainState:
     preset: 199 s, then 164 s); every caller of the update (training, the bench)
     starts from ``init_train_state``."""
     return jax.device_put(ts, jax.local_devices()[0])
-
-
-def _all_finite(tree) -> bool:
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree)
-               if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating))
 
 
 class Logger:
@@ -461,7 +457,7 @@ class Run:
                                 ret=f"{window['return_sum'] / n:.1f}",
                                 branch=f"{window['generation_sum'] / n:.1f}", eps=int(n))
             if (u + 1) % self.cfg.log_every == 0 or u + 1 == stop:
-                if not _all_finite(ts.params):
+                if not all_finite(ts.params):
                     raise FloatingPointError(
                         f"update {u + 1}: the PPO update produced non-finite parameters; "
                         "the last checkpoint is left as it was")
