@@ -214,7 +214,9 @@ def test_restarts_from_policy_episodes(tiny_run):
     nodes = np.asarray(states.pipeline_state.robot.nodes)
     assert len({a.tobytes() for a in nodes}) > 4  # the robot moved along the way
     wrapped = CachedAutoReset(env)
-    batch = wrapped.reset(jax.random.split(jax.random.PRNGKey(1), 4))
+    # Jitted: the training run's reset of its 4 envs (the same program, from the
+    # persistent cache); op by op, the reset's loops took 40 s to dispatch.
+    batch = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(1), 4))
     # Jitted, as in the PPO update, with the host (numpy) states as constants.
     out = jax.jit(lambda b, k: wrapped.restart_spread(b, k, 4, states))(
         batch, jax.random.PRNGKey(2))
