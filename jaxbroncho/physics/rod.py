@@ -55,14 +55,8 @@ def _overlap(a, b, c, d):
     return jnp.maximum(0.0, jnp.minimum(b, d) - jnp.maximum(a, c))
 
 
-@jax.jit
 def layout(model: RobotModel, act: Actuation) -> Layout:
-    """Element layout, joint stiffness, rest angles and sample radii for ``act``.
-
-    Jitted on its own, as ``forward`` and ``wall.gaps`` are: a step evaluates it
-    a dozen times and JAX traces it once per argument shapes; XLA inlines the
-    call, so the numbers are the same bit for bit.
-    """
+    """Element layout, joint stiffness, rest angles and sample radii for ``act``."""
     ns, ne = model.n_sheath, model.n_endo
     dt = model.EI_sheath.dtype
     ls = jnp.asarray(act.insertion, dt)
@@ -162,9 +156,8 @@ class Kinematics:
     samples: jax.Array
 
 
-@jax.jit
 def forward(theta: jax.Array, h: jax.Array, entry: jax.Array, base: jax.Array) -> Kinematics:
-    """Forward kinematics of one rod (jitted on its own: see ``layout``).
+    """Forward kinematics of one rod.
 
     Args:
       theta: (N, 2) float, rad: joint rotations.

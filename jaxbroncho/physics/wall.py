@@ -190,15 +190,8 @@ def wall_depth_and_normal(grid: SDFGrid, p: jax.Array):
     return jnp.mean(d), (v.T @ d) / (4.0 * delta), (v.T @ g) / (4.0 * delta), jnp.mean(g, 0)
 
 
-@jax.jit
 def gaps(grid: SDFGrid | ContactField, samples: jax.Array, radius: jax.Array):
     """Penetration, normal and normal derivative at each contact sample.
-
-    Jitted on its own, as ``rod.layout`` and ``rod.forward`` are, so that a
-    step's dozen evaluations trace the lookup once (JAX caches the trace by
-    argument shapes, and its batched copies by batch axes). XLA inlines the
-    call: rollouts give the same numbers bit for bit, and tracing an env step
-    takes a third of the time (docs/log/physics.md).
 
     Args:
       grid: the airway SDF (four-point stencil) or its ``ContactField`` (one read).
