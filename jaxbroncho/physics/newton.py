@@ -340,18 +340,53 @@ def select(c, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
-class Problem:
-    """One solve's fixed data (a plain closure inside one trace, not a pytree)."""
+def evaluate(model, grid, entry, base, tip_force, theta, lay) -> Eval:
+    """Kinematics, wall gaps, loads and residual of the shape theta (N, 2) rad on ``lay``."""
+    k = rod.forward(theta, lay.h, entry, base)
+    phi, normal, dn, dphi = gaps(grid, k.samples, lay.radius)
+    w = _loads(phi, normal, model.contact_stiffness, tip_force)
+    return Eval(k, phi, normal, dn, dphi, w, _residual(theta, lay, k, w))
 
-    def __init__(self, model, grid, entry, base, tip_force):
+
+def newton_direction(model, theta, lay, ev, mu):
+    """(N, 2) rad: the Levenberg-Marquardt-damped Newton step at theta, capped per joint."""
+    ch = jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
+                  ev.w, model.contact_stiffness)
+    d = ch.solve(mu, -ev.r, refine=DIRECTION_REFINE)  # inexact Newton (see DIRECTION_REFINE)
+    d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
+    big = jnp.max(jnp.abs(d))
+    return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
+
+
+# Trace caches for the stall search, the one exception to "library code does
+# not call jit" (STYLE.md 5): a step evaluates the residual a dozen times and
+# takes several Newton directions, and JAX traces a jitted function once per
+# argument shapes (its batched copies once per batch axes) where it would
+# trace the plain one at every call. XLA inlines the calls, so the search
+# computes the same numbers bit for bit, and tracing an env step takes about
+# a third of the time (docs/log/physics.md). Only the search uses them: it
+# is never differentiated (its outputs carry no tangent), whereas the
+# linearised and transposed copy of a jitted call is another program that
+# rounds differently, so ``solver.equilibrium`` keeps the plain functions.
+evaluate_traced_once = jax.jit(evaluate)
+newton_direction_traced_once = jax.jit(newton_direction)
+
+
+class Problem:
+    """One solve's fixed data (a plain closure inside one trace, not a pytree).
+
+    ``traced_once``: evaluate through the trace caches (``evaluate_traced_once``;
+    the stall search only, never differentiated).
+    """
+
+    def __init__(self, model, grid, entry, base, tip_force, traced_once: bool = False):
         self.model, self.grid = model, grid
         self.entry, self.base, self.tip_force = entry, base, tip_force
+        self.traced_once = traced_once
 
     def eval(self, theta, lay) -> Eval:
-        k = rod.forward(theta, lay.h, self.entry, self.base)
-        phi, normal, dn, dphi = gaps(self.grid, k.samples, lay.radius)
-        w = _loads(phi, normal, self.model.contact_stiffness, self.tip_force)
-        return Eval(k, phi, normal, dn, dphi, w, _residual(theta, lay, k, w))
+        f = evaluate_traced_once if self.traced_once else evaluate
+        return f(self.model, self.grid, self.entry, self.base, self.tip_force, theta, lay)
 
     def energy(self, theta, lay, ev):
         """() J: bending + contact penalty + tip-load potential energy."""
@@ -388,13 +423,8 @@ class Problem:
 
     def direction(self, theta, lay, ev, mu):
         """(N, 2) rad: the Levenberg-Marquardt-damped Newton step, capped per joint."""
-        model = self.model
-        ch = jacobian(lay, ev.kin, ev.phi > 0.0, ev.phi, ev.normal, (ev.dn, ev.dphi),
-                      ev.w, model.contact_stiffness)
-        d = ch.solve(mu, -ev.r, refine=DIRECTION_REFINE)  # inexact Newton (see DIRECTION_REFINE)
-        d = jnp.where(jnp.all(jnp.isfinite(d)), d, 0.0)
-        big = jnp.max(jnp.abs(d))
-        return d * jnp.minimum(1.0, model.max_rotation / jnp.maximum(big, 1e-30))
+        f = newton_direction_traced_once if self.traced_once else newton_direction
+        return f(self.model, theta, lay, ev, mu)
 
     def line_search(self, theta, lay, ev, d, mu, restart, restart_lay, do_restart):
         """Take the step d by a two-point line search, or restart.

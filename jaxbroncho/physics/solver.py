@@ -94,8 +94,14 @@ class _Iterate:
     done: jax.Array
 
 
+# The stall search's layouts through a trace cache, as its evaluations
+# (``newton.evaluate_traced_once``, which says why and why only here).
+_layout_traced_once = jax.jit(rod.layout)
+
+
 def _lay_of(model, s: _Search, k):
-    return rod.layout(model, _lerp(s.prev, s.cmd, jnp.asarray(_FRACTIONS, s.theta.dtype)[k]))
+    frac = jnp.asarray(_FRACTIONS, s.theta.dtype)[k]
+    return _layout_traced_once(model, _lerp(s.prev, s.cmd, frac))
 
 
 def _guess(s: _Search, k):
@@ -112,7 +118,7 @@ def _search_start(model, grid, state, entry, base, tip_force):
     kc = model.contact_stiffness
     held = jnp.where(state.converged, jnp.max(state.contact_force), 0.0)
     limit = jnp.maximum(model.force_limit, held)
-    prob = Problem(model, grid, entry, base, tip_force)
+    prob = Problem(model, grid, entry, base, tip_force, traced_once=True)
     # Warm start from the move linearised at the previous shape: along the
     # move (t in [0, 1]), theta(t) ~ theta_prev + t v with J v = -dr/dt and
     # phi_m(t) ~ phi_m + t (dphi_m/dt + dphi_m . dp_m(v)) (``predicted_gap``).
@@ -121,10 +127,10 @@ def _search_start(model, grid, state, entry, base, tip_force):
     # search at the fraction this predicts to reach the force limit was too
     # pessimistic: the rod slides along the wall, which the linearisation
     # misses, and 35-40% of explorer commands stalled at 0.1-0.2 N.)
-    lay_prev = rod.layout(model, prev)
+    lay_prev = _layout_traced_once(model, prev)
 
     def at(t):
-        return prob.eval(state.theta, rod.layout(model, _lerp(prev, cmd, t)))
+        return prob.eval(state.theta, _layout_traced_once(model, _lerp(prev, cmd, t)))
 
     ev_p, ev_t = jax.jvp(at, (jnp.zeros((), dt),), (jnp.ones((), dt),))
 
@@ -157,7 +163,7 @@ def _search_iterate(model, grid, s: _Search, c: _Iterate, budget: int) -> _Itera
     A robot's iterates depend on its own data only, so stopping at a budget
     and carrying on later (``_search_batch``) repeats the same sequence.
     """
-    prob = Problem(model, grid, s.entry, s.base, s.tip_force)
+    prob = Problem(model, grid, s.entry, s.base, s.tip_force, traced_once=True)
     last = len(_FRACTIONS) - 1
     limit = s.limit
 
