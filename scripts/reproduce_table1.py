@@ -3,6 +3,7 @@
     python scripts/reproduce_table1.py                 # the full run (resumable)
     python scripts/reproduce_table1.py --quick         # a reduced run (small budgets)
     python scripts/reproduce_table1.py --tasks UL5 --methods aea bronchocopilot
+    python scripts/reproduce_table1.py --tables-only  # the tables of the pairs finished so far
 
 Each (task, method) is a subprocess of the package's own commands, and its
 result is kept as ``ROOT/TASK/METHOD.json`` (ROOT: ``runs/table1``, or
@@ -66,6 +67,9 @@ def run_arguments(ap: argparse.ArgumentParser, table: str, seeds: int) -> None:
     ap.add_argument("--root", default=None, help=f"run folders (runs/{table}[-quick])")
     ap.add_argument("--out", default=None, help="tables (docs/results; --quick: ROOT)")
     ap.add_argument("--redo", action="store_true", help="run the named pairs again")
+    ap.add_argument("--tables-only", action="store_true",
+                    help="run nothing: write the tables from the named pairs that have "
+                         "finished (a partial run's tables) and list the others")
 
 
 def run_defaults(args, table: str, seeds: int) -> None:
@@ -77,6 +81,13 @@ def run_defaults(args, table: str, seeds: int) -> None:
         args.seeds = 1 if q else seeds
     args.root = Path(args.root or (f"runs/{table}-quick" if q else f"runs/{table}"))
     args.out = Path(args.out or (args.root if q else "docs/results"))
+    if args.tables_only and args.redo:
+        raise SystemExit("--tables-only runs nothing, so --redo does not apply")
+
+
+def not_run_line(missing: list[str]) -> list[str]:
+    """The tables' line naming the pairs that have not finished (none: no line)."""
+    return ["", f"Not run yet ({len(missing)}): {', '.join(missing)}."] if missing else []
 
 
 def parse(argv=None):
@@ -180,8 +191,9 @@ def write_csv(path: Path, rows: list[dict], columns) -> None:
                             else r[k]) for k in columns})
 
 
-def write_tables(rows: list[dict], out: Path, args) -> None:
-    """``table1.csv`` and ``table1.md`` from the finished rows."""
+def write_tables(rows: list[dict], out: Path, args, missing: list[str] = ()) -> None:
+    """``table1.csv`` and ``table1.md`` from the finished rows; ``missing``: the
+    named pairs not run yet ("TASK METHOD")."""
     write_csv(out / "table1.csv", rows, COLUMNS)
     lines = ["# Table I on this simulator", "",
              f"{args.trials} trials x {args.seeds} reset seeds per pair"
@@ -198,6 +210,7 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
             f"({PAPER_SR[r['method']][i]}) | {_fmt(r['na'], 0)} ({na_p}) | "
             f"{_fmt(r['tl'], 2)} ({tl_p}) | {_fmt(r['f_max'])} | {_fmt(r['f_avg'])} | "
             f"{r['wall_s'] / 60:.0f} min |".replace(" ()", ""))
+    lines += not_run_line(list(missing))
     lines += ["", "Made by `python scripts/reproduce_table1.py"
               f"{' --quick' if args.quick else ''}`; each pair's command and log are in "
               f"`{args.root}/TASK/METHOD.log` (not committed)."]
@@ -206,13 +219,19 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
 
 def main(argv=None) -> None:
     args = parse(argv)
-    rows = []
+    rows, missing = [], []
+    if args.tables_only:
+        missing = [f"{t} {LABELS[m]}" for t in args.tasks for m in args.methods
+                   if not (args.root / t / f"{m}.json").exists()]
     for task in args.tasks:
         for method in args.methods:
             done = args.root / task / f"{method}.json"
             if done.exists() and not args.redo:
                 row = json.loads(done.read_text())
                 print(f"{task} {method}: kept ({done})", flush=True)
+            elif args.tables_only:
+                print(f"{task} {method}: not run yet", flush=True)
+                continue
             else:
                 done.parent.mkdir(parents=True, exist_ok=True)
                 print(f"{task} {method}: running (log {done.with_suffix('.log')})", flush=True)
@@ -221,7 +240,10 @@ def main(argv=None) -> None:
                 print(f"{task} {method}: SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min",
                       flush=True)
             rows.append(row)
-            write_tables(rows, args.out, args)
+            write_tables(rows, args.out, args, missing)
+    if args.tables_only and not rows:
+        raise SystemExit(f"reproduce_table1: no finished pair under {args.root} among the "
+                         "named tasks and methods")
     print(json.dumps({"rows": len(rows), "csv": str(args.out / "table1.csv"),
                       "md": str(args.out / "table1.md")}))
 

@@ -49,6 +49,7 @@ from reproduce_table1 import (  # noqa: E402  (the same subprocess contract and 
     QUICK_TRAIN,
     _fmt,
     _module,
+    not_run_line,
     run_arguments,
     run_defaults,
     write_csv,
@@ -169,8 +170,9 @@ def run_pair(case: str, generation: int, source: Path, args) -> dict:
             "encoder": str(source)}
 
 
-def write_tables(rows: list[dict], out: Path, args) -> None:
-    """``table2.csv`` and ``table2.md`` from the finished rows."""
+def write_tables(rows: list[dict], out: Path, args, missing: list[str] = ()) -> None:
+    """``table2.csv`` and ``table2.md`` from the finished rows; ``missing``: the
+    named pairs not run yet ("CASE gen G")."""
     write_csv(out / "table2.csv", rows, COLUMNS)
     gens = sorted({r["generation"] for r in rows})
     cases = [c for c in CASES if any(r["case"] == c for r in rows)]
@@ -201,6 +203,7 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
             cells.append(f"{sr} ({paper})")
         mean = f"{sum(times) / len(times) / 60:.0f} min a target" if times else "-"
         lines.append(f"| {c} | " + " | ".join(cells) + f" | {mean} |")
+    lines += not_run_line(list(missing))
     lines += ["", f"The paper's transfer training took {PAPER_TRANSFER_H} h a target (an RTX "
               "4070); ours is the stage III command's wall time on this machine, compilation "
               "included.", "", "Made by `python scripts/reproduce_table2.py"
@@ -211,13 +214,19 @@ def write_tables(rows: list[dict], out: Path, args) -> None:
 
 def main(argv=None) -> None:
     args = parse(argv)
-    rows, source, failed = [], None, []
+    rows, source, failed, missing = [], None, [], []
+    if args.tables_only:
+        missing = [f"{c} gen {g}" for c in args.cases for g in args.generations
+                   if not (args.root / c / f"g{g}.json").exists()]
     for case in args.cases:
         for g in args.generations:
             done = args.root / case / f"g{g}.json"
             if done.exists() and not args.redo:
                 row = json.loads(done.read_text())
                 print(f"{case} gen {g}: kept ({done})", flush=True)
+            elif args.tables_only:
+                print(f"{case} gen {g}: not run yet", flush=True)
+                continue
             else:
                 source = source or source_encoder(args)
                 done.parent.mkdir(parents=True, exist_ok=True)
@@ -232,7 +241,10 @@ def main(argv=None) -> None:
                           + (f" in {row['train_s'] / 60:.0f} min" if row["train_s"] else
                              f" ({row.get('note', '')})"), flush=True)
             rows.append(row)
-            write_tables(rows, args.out, args)
+            write_tables(rows, args.out, args, missing)
+    if args.tables_only and not rows:
+        raise SystemExit(f"reproduce_table2: no finished pair under {args.root} among the "
+                         "named cases and generations")
     print(json.dumps({"rows": len(rows), "failed": failed, "csv": str(args.out / "table2.csv"),
                       "md": str(args.out / "table2.md")}))
     if failed:  # not kept as finished: a second call runs them again

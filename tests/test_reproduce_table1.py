@@ -48,3 +48,29 @@ def test_tables_and_resume(table1, tmp_path, monkeypatch, capsys):
 def test_bad_counts_are_refused(table1):
     with pytest.raises(SystemExit):
         table1.parse(["--trials", "0"])
+
+
+def test_tables_only_writes_the_finished_pairs_and_runs_nothing(table1, tmp_path, monkeypatch,
+                                                              capsys):
+    def fake(task, method, args):
+        raise AssertionError(f"--tables-only ran {task} {method}")
+
+    monkeypatch.setattr(table1, "run_pair", fake)
+    root = tmp_path / "runs"
+    argv = ["--tables-only", "--root", str(root), "--out", str(tmp_path / "out")]
+    with pytest.raises(SystemExit, match="no finished pair"):
+        table1.main(argv)
+    (root / "UR5").mkdir(parents=True)
+    (root / "UR5" / "aea.json").write_text(json.dumps(
+        {"method": "aea", "task": "UR5", "sr": 25.0, "sr_std": 2.0, "na": 150.0, "tl": 1.1,
+         "f_max": 12.0, "f_avg": 6.0, "wall_s": 480.0, "trials": 80, "seeds": 3}))
+    table1.main(argv)
+    rows = list(csv.DictReader((tmp_path / "out" / "table1.csv").open()))
+    assert [(r["method"], r["task"], r["sr"]) for r in rows] == [("aea", "UR5", "25.0")]
+    md = (tmp_path / "out" / "table1.md").read_text()
+    assert "| AEA | UR5 | 25.0 +- 2.0 (76.2) |" in md
+    assert "Not run yet (20): UL5 AEA, UL5 DQNN," in md and "LL5 BronchoCopilot." in md
+    assert "UR5 AEA," not in md
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == 1
+    with pytest.raises(SystemExit, match="--redo"):
+        table1.parse(["--tables-only", "--redo"])

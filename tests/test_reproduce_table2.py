@@ -55,6 +55,15 @@ def test_tables_and_resume(table2, tmp_path, monkeypatch, capsys):
     assert calls == [] and sources == []
     table2.main(argv[:3] + ["--generations", "2", "--root", str(tmp_path / "runs"), "--redo"])
     assert calls == [("case1", 2)]
+    # --tables-only: the finished pairs' tables, nothing run (no encoder either).
+    calls.clear()
+    sources.clear()
+    table2.main(["--quick", "--cases", "case1", "case2", "--generations", "2",
+                 "--root", str(tmp_path / "runs"), "--tables-only"])
+    assert calls == [] and sources == []
+    md = (tmp_path / "runs" / "table2.md").read_text()
+    assert "| case1 | 50.0 LUL (100.0) | 10 min a target |" in md
+    assert "Not run yet (1): case2 gen 2." in md
 
 
 def test_bad_arguments_are_refused(table2, tmp_path):
