@@ -173,6 +173,8 @@ def run_pair(task: str, method: str, args) -> dict:
            "wall_s": round(time.perf_counter() - t0, 1), "trials": args.trials,
            "seeds": args.seeds, "train": {k: trained[k] for k in ("env_steps", "wall_s")
                                           if k in trained}}
+    # Kept for the reader, not the tables: how the trials ended and how deep they went.
+    row.update({k: ev[k] for k in ("exits", "generation_reached", "sr_per_seed") if k in ev})
     return row
 
 

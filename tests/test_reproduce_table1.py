@@ -74,3 +74,20 @@ def test_tables_only_writes_the_finished_pairs_and_runs_nothing(table1, tmp_path
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == 1
     with pytest.raises(SystemExit, match="--redo"):
         table1.parse(["--tables-only", "--redo"])
+
+
+def test_a_pair_keeps_how_its_trials_ended(table1, tmp_path, monkeypatch):
+    seen = []
+
+    def fake_module(name, argv, log):
+        seen.append((name, argv))
+        return {"sr": 12.5, "sr_std": 0.0, "na": 200.0, "tl": 1.0, "f_max_01n": 15.0,
+                "f_avg_01n": 8.0, "exits": {"success": 1, "time": 7},
+                "generation_reached": 2.5, "sr_per_seed": [12.5]}
+
+    monkeypatch.setattr(table1, "_module", fake_module)
+    args = table1.parse(["--quick", "--root", str(tmp_path / "runs")])
+    row = table1.run_pair("UL5", "aea", args)
+    assert seen[0][0] == "jaxbroncho.evaluate" and "--method" in seen[0][1]
+    assert row["sr"] == 12.5 and row["f_max"] == 15.0 and row["trials"] == 8
+    assert row["exits"] == {"success": 1, "time": 7} and row["generation_reached"] == 2.5
