@@ -153,7 +153,8 @@ def build_config(args):
     """The ``TrainConfig`` the arguments describe; ``ValueError`` naming what is wrong."""
     from jaxbroncho.env import EnvConfig
 
-    cfg = preset(args.config)
+    # The task given to the preset: the small preset's settings differ per task.
+    cfg = preset(args.config, task=args.task)
     enc, ppo, top = {}, {}, {"task": args.task, "case": args.case}
     # Options copied as they are, where given: (field, argument) per config part.
     given = (

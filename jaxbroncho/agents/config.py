@@ -376,6 +376,27 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
+# The small preset's settings per task of the paper, where they differ from its
+# UL5 settings (endoscope lead 30 mm, a quarter of the episodes started along
+# explorer episodes), each the best measured on the default airway
+# (docs/log/agents.md, 2026-12-24): UR5 98.75% greedy at a 25 mm lead (0% at
+# 30 mm: its sheath stops short of the turn); LL5 100% without the lead and
+# without the explorer's start states (the rl preset; 72.5% with UL5's).
+# Top-level fields, and PPO fields under "ppo".
+SMALL_TASK_SETTINGS = {
+    "UR5": {"endo_lead": 0.025},
+    "LL5": {"endo_lead": 0.0, "ppo": {"restart_share": 0.0, "restart_source": "running"}},
+}
+
+
+def small_for_task(cfg: TrainConfig, task: str) -> TrainConfig:
+    """``cfg`` (the small preset) with ``SMALL_TASK_SETTINGS[task]`` applied; other
+    tasks keep UL5's settings."""
+    s = dict(SMALL_TASK_SETTINGS.get(task, {}))
+    ppo = s.pop("ppo", {})
+    return dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **ppo), **s)
+
+
 def preset(name: str, **changes) -> TrainConfig:
     """The named preset with ``changes`` applied (``ValueError`` for an unknown name)."""
     if name in ("small", "rl"):
@@ -403,6 +424,7 @@ def preset(name: str, **changes) -> TrainConfig:
         if name == "small":
             cfg = dataclasses.replace(cfg, preset="small", endo_lead=0.03, ppo=dataclasses.replace(
                 cfg.ppo, restart_share=0.25, restart_source="explorer"))
+            cfg = small_for_task(cfg, changes.get("task", cfg.task))
     elif name == "bc":
         # The imitation recipe, reported apart: the actor warm-started on 64
         # scripted explorer episodes, which it keeps imitating (DAPG), with the

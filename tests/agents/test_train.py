@@ -247,6 +247,21 @@ def test_the_options_reach_the_config():
         "small", 0, 0.0, True, 16, 0.05, 0.001, 100.0, 1.0, -5.0, 0.03, 200, 600_000, 0.25,
         "explorer")
     assert small.robot_settings() == {"sheath_bend_max": 0.65}
+    # ... with the endoscope's lead and the explorer's start states per task (UL5's
+    # for any task it does not name), a flag still above them.
+    def lead_and_starts(*argv):
+        c = train.build_config(train.parse(list(argv)))
+        return c.task, c.endo_lead, c.ppo.restart_share
+    assert lead_and_starts("--task", "UR5") == ("UR5", 0.025, 0.25)
+    assert lead_and_starts("--task", "LL5") == ("LL5", 0.0, 0.0)
+    assert lead_and_starts("--task", "LUL:3") == ("LUL:3", 0.03, 0.25)
+    assert lead_and_starts("--task", "LL5", "--endo-lead", "0.01", "--restart-share",
+                           "0.5") == ("LL5", 0.01, 0.5)
+    assert lead_and_starts("--task", "UR5", "--config", "rl") == ("UR5", 0.0, 0.0)
+    # LL5's small preset is the rl preset (run I's recipe, 100% there).
+    ll5 = train.build_config(train.parse(["--task", "LL5"]))
+    assert ll5 == train.build_config(train.parse(["--task", "LL5", "--config", "rl"])).replace(
+        preset="small")
     # The bc preset: the same sizes with the imitation recipe, and the way back to the
     # paper's form.
     bc = train.build_config(train.parse(["--config", "bc"]))
