@@ -30,7 +30,8 @@ again. ROOT is
 f_max, f_avg, train_s) and ``OUT/table2.md`` (SR by generation, the paper's
 beside, and the transfer training time), OUT = docs/results (``--quick``: ROOT),
 after every finished pair. The training time is the stage III command's wall
-time (PPO with its imitation warm start, compilation included), without the
+time (PPO, with the explorer episodes its start states are drawn from, or
+``--quick``'s imitation warm start; compilation included), without the
 evaluation.
 """
 
