@@ -15,7 +15,8 @@ the named pairs again). The methods:
 - ``dqnn``: ``agents.dqn`` (a DQN on the images), then ``evaluate --method dqnn``;
 - ``wo_p``, ``wo_v``, ``concat``, ``sum``, ``bronchocopilot``: ``train`` with
   ``--modality vision``, ``--modality proprio``, ``--fusion concat``,
-  ``--fusion sum`` or nothing (the small preset, all stages), then
+  ``--fusion sum`` or nothing (the small preset with its settings per task,
+  ``agents.config.SMALL_TASK_SETTINGS``; all stages), then
   ``evaluate`` over the seeds. The variants of one task share the stage I
   dataset and the explorer demonstrations (copied from the first finished
   variant of the task: the same env config and seed make them the same).
