@@ -415,7 +415,8 @@ def preset(name: str, **changes) -> TrainConfig:
         # (LL5 100%, the upper lobes 0%). The lead is the one setting the tasks
         # disagree on: UR5 reaches 98.75% at --endo-lead 0.025 (93.75% at 0.02;
         # 0% at 0.03, where its sheath stops short of the turn), UL5 93.75% at
-        # 0.03 (80% at 0.025; at 0.02 it does not reach path branch 3).
+        # 0.03 (80% at 0.025; at 0.02 it does not reach path branch 3), so ``small``
+        # sets it per task (``SMALL_TASK_SETTINGS``, applied below).
         cfg = TrainConfig(
             preset="rl", w_stall=0.05, mask_undo=True, mask_revisit=16, w_off=100.0,
             w_aim=1.0, break_penalty=-5.0, sheath_bend_max=0.65,
