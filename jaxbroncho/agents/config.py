@@ -77,6 +77,11 @@ class PretrainConfig:
     samples: frame triples in the stage I dataset (the paper: ~30,000).
     collect_envs: environments stepped side by side while collecting.
     episode_steps: steps per collected episode before all are reset [actions].
+      ``samples / collect_envs`` must leave room for whole episodes: the noisy
+      explorer needs 150-300 actions to a 5th-generation target, and a
+      dataset cut at 64 steps an episode (64 envs, 4,096 samples, before
+      2026-12-25) held only the first 11-14 cm of the path, so the policy met
+      the deep airways' views and backbones only in stage III.
     noise: probability of a random action in the collecting explorer [-].
     epochs_stage1, epochs_stage2: passes over the dataset (the paper: 50).
     batch: minibatch size; lr: Adam learning rate.
@@ -87,8 +92,8 @@ class PretrainConfig:
     """
 
     samples: int = 4096
-    collect_envs: int = 64
-    episode_steps: int = 96
+    collect_envs: int = 8
+    episode_steps: int = 400
     noise: float = 0.35
     epochs_stage1: int = 8
     epochs_stage2: int = 4
@@ -439,7 +444,7 @@ def preset(name: str, **changes) -> TrainConfig:
         cfg = TrainConfig(
             preset="paper", image_size=128, eval_trials=80,
             encoder=EncoderConfig(channels=(64, 128, 256, 512), blocks=(3, 4, 6, 3)),
-            pretrain=PretrainConfig(samples=30_000, collect_envs=256, epochs_stage1=50,
+            pretrain=PretrainConfig(samples=30_000, collect_envs=64, epochs_stage1=50,
                                     epochs_stage2=50),
             ppo=PPOConfig(num_envs=256, rollout_steps=64, total_env_steps=500_000,
                           minibatches=8),

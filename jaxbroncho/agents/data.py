@@ -42,11 +42,21 @@ class Normaliser:
         return (p - self.mean) / self.std
 
     @staticmethod
-    def fit(proprio: np.ndarray) -> Normaliser:
-        """From samples (N, 3 n); std floored at 1e-3 (a coordinate that never moves)."""
+    def fit(proprio: np.ndarray, floor: float = 1e-3) -> Normaliser:
+        """From samples (N, 3 n); each std floored at ``floor`` (proprio units).
+
+        The floor keeps a coordinate the dataset hardly moved from turning a
+        small excursion into a huge input: ``pipeline`` passes 2 mm
+        (``PROPRIO_STD_FLOOR``). With the old 1e-3 (0.1 mm at the default
+        proprio_scale), the lateral coordinates of the tracheal points had a
+        std of 0.02-0.1 mm in LL5's dataset, and the trained agent's greedy
+        rollouts put 18% of its normalised coordinates beyond +-10.
+        """
+        if not floor > 0:
+            raise ValueError(f"Normaliser.fit: floor = {floor}; it must be positive")
         p = np.asarray(proprio, np.float64)
         return Normaliser(mean=jnp.asarray(p.mean(0), jnp.float32),
-                          std=jnp.asarray(np.maximum(p.std(0), 1e-3), jnp.float32))
+                          std=jnp.asarray(np.maximum(p.std(0), floor), jnp.float32))
 
 
 def save_npz(path: str | Path, **arrays) -> None:

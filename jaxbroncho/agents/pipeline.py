@@ -36,6 +36,8 @@ from jaxbroncho.agents.ppo import TrainState, make_optimizer, make_update
 from jaxbroncho.checks import all_finite
 
 STAGES = ("all", "1", "2", "3", "eval")
+# Smallest std the proprio normaliser gives a backbone coordinate [m] (``Normaliser.fit``).
+PROPRIO_STD_FLOOR = 0.002
 
 
 def use_compilation_cache() -> None:
@@ -243,14 +245,18 @@ class Run:
     def dataset(self) -> Dataset:
         """The stage I dataset: the recorded episodes (``pretrain.recordings``, all
         their steps in order, up to ``samples``), topped up by the noisy explorer;
-        ``LOGDIR/dataset.npz`` is reused while its size and recordings match."""
+        ``LOGDIR/dataset.npz`` is reused while its size, recordings and collection
+        settings (``collect_envs``, ``episode_steps``, ``noise``) match."""
         p = self.cfg.pretrain
         path, made = self.logdir / "dataset.npz", self.logdir / "dataset.json"
         tag = recordings_tag(p.recordings)
+        how = {"collect_envs": p.collect_envs, "episode_steps": p.episode_steps,
+               "noise": p.noise}
         if path.exists():
             data = Dataset.load(path)
-            saved = json.loads(made.read_text()).get("recordings", []) if made.exists() else []
-            if data.size == p.samples and saved == tag:
+            saved = json.loads(made.read_text()) if made.exists() else {}
+            if (data.size == p.samples and saved.get("recordings", []) == tag
+                    and saved.get("collect") == how):
                 return data
 
         def explore(count: int) -> Dataset:
@@ -264,14 +270,14 @@ class Run:
         else:
             data = explore(p.samples)
         data.save(path)
-        made.write_text(json.dumps({"recordings": tag}, indent=1))
+        made.write_text(json.dumps({"recordings": tag, "collect": how}, indent=1))
         return data
 
     def pretrain(self, stages=("1", "2")) -> tuple[dict, Normaliser, dict]:
         """Stages I and II; returns (params, normaliser, losses per stage and epoch)."""
         p = self.cfg.pretrain
         data = self.dataset()
-        norm = Normaliser.fit(data.proprio)
+        norm = Normaliser.fit(data.proprio, PROPRIO_STD_FLOOR / self.env.config.proprio_scale)
         params = init_params(self.agent, self.cfg, jax.random.fold_in(self.key, 2))
         losses = {}
         if "1" in stages:

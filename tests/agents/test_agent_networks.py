@@ -199,6 +199,26 @@ def test_config_errors(bad, match):
         TrainConfig(**bad())
 
 
+def test_normaliser_floors_the_std():
+    """A coordinate the dataset hardly moved gets the floor, not its own tiny std."""
+    p = np.zeros((10, 6), np.float32)
+    p[:, 0] = np.arange(10)
+    p[:, 1] = 1e-4 * np.arange(10)
+    norm = Normaliser.fit(p, floor=0.02)
+    np.testing.assert_allclose(np.asarray(norm.std), [np.arange(10).std(), 0.02, 0.02, 0.02, 0.02,
+                                                     0.02], rtol=1e-6)
+    with pytest.raises(ValueError, match="floor"):
+        Normaliser.fit(p, floor=0.0)
+
+
+@pytest.mark.parametrize("name", ["small", "paper"])
+def test_the_stage1_collection_holds_whole_episodes(name):
+    """Each collecting env runs long enough to reach a 5th-generation target (the
+    noisy explorer takes 150-300 actions), so the dataset sees the deep airways."""
+    p = preset(name).pretrain
+    assert p.episode_steps >= 300 and p.samples // p.collect_envs >= p.episode_steps
+
+
 def test_unknown_preset():
     with pytest.raises(ValueError, match="unknown preset"):
         preset("huge")

@@ -166,6 +166,11 @@ def test_recorded_episodes_come_first_in_the_stage1_dataset(tiny_run, tmp_path):
     assert run.dataset().frames.max() == 7  # reused
     record(9)
     assert run.dataset().frames.max() == 9  # the recording changed: rebuilt
+    # Other collection settings: rebuilt too, and dataset.json says which.
+    run.cfg = run.cfg.replace(pretrain=dataclasses.replace(run.cfg.pretrain, episode_steps=9))
+    run.dataset()
+    made = json.loads((tmp_path / "run" / "dataset.json").read_text())
+    assert made["collect"]["episode_steps"] == 9
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"\x00" * 64)
     with pytest.raises(SystemExit, match="recording"):
