@@ -375,22 +375,16 @@ def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
     batch = jax.vmap(apply_action, in_axes=(None, 0, 0))(model, batch, acts[24])
     args = (tube, batch, ENTRY, rod.base_frame(DOWN), jnp.zeros(3))
     axes = (None, 0, None, None, None)
+    # The rule with a shared model (the env's) is traced here, the tail compacted;
+    # it is compiled and checked below with a batched model under forward mode,
+    # the same rule, so that the test compiles the compacted search once.
     batched = jax.vmap(solver.stall_search, in_axes=(None,) + axes)
-    assert "top_k" in str(jax.make_jaxpr(batched)(model, *args))  # the tail is compacted
-    fast = jax.jit(batched)(model, *args)
+    assert "top_k" in str(jax.make_jaxpr(batched)(model, *args))
     plain = jax.jit(jax.vmap(solver._search_one, in_axes=(None,) + axes))(model, *args)
-    # Same fraction and convergence; iterations and shapes to rounding (a
-    # lane's arithmetic can round differently in a batch of another size, and
-    # at a tolerance of 1e-5 N m that can cost one more Newton iteration).
-    for i in (0, 3):
-        np.testing.assert_array_equal(np.asarray(fast[i]), np.asarray(plain[i]))
     assert bool(jnp.all(plain[3]))
-    assert int(jnp.max(jnp.abs(fast[2] - plain[2]))) <= 1
-    _assert_same_equilibrium(model, tube, batch, plain, fast)
     its = np.asarray(plain[2])
     assert its.max() > its.min() + 2  # the batch has a tail to compact
-    # A batched model (per-robot stiffness) under forward mode takes the same
-    # rule (one compilation for both).
+    # A batched model (per-robot stiffness, here all the same) under forward mode.
     models = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), model)
 
     def search_of(bend):  # (8,) rad: the sheath's xOz bend command of each robot
@@ -401,7 +395,11 @@ def test_batched_search_agrees_with_plain_vmap(tube, monkeypatch):
 
     bend = batch.actuation.sheath_bend[:, 0]
     out, tan = jax.jit(lambda x: jax.jvp(search_of, (x,), (jnp.ones_like(x),)))(bend)
-    np.testing.assert_array_equal(np.asarray(out[3]), np.asarray(plain[3]))
+    # Same fraction and convergence; iterations and shapes to rounding (a
+    # lane's arithmetic can round differently in a batch of another size, and
+    # at a tolerance of 1e-5 N m that can cost one more Newton iteration).
+    for i in (0, 3):
+        np.testing.assert_array_equal(np.asarray(out[i]), np.asarray(plain[i]))
     assert int(jnp.max(jnp.abs(out[2] - plain[2]))) <= 1
     _assert_same_equilibrium(model, tube, batch, plain, out)
     assert float(jnp.max(jnp.abs(tan[1]))) == 0.0
