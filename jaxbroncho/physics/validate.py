@@ -11,7 +11,7 @@ line) with:
   minimum endoscope extension) against Euler-Bernoulli, P int (L-s)^2/EI ds
   (= P L^3 / 3 EI for uniform EI); relative error of the deflection.
 * ``large_deflection_rel_err``: tip load with P L^2 / EI = 3 against the
-  elastica (scipy ``solve_bvp``), same norm as the arc.
+  elastica (shooting with scipy's ``solve_ivp``), same norm as the arc.
 * ``max_penetration_mm``, ``converged_fraction``, ``nan_steps``: over random
   action rollouts in the default airway (insert-biased random policy),
   contact through its baked ``ContactField``.
@@ -29,7 +29,8 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.integrate import solve_bvp
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 from jaxbroncho.physics import (
     Actuation,
@@ -41,6 +42,11 @@ from jaxbroncho.physics import (
     step,
     with_youngs_moduli,
 )
+
+# One robot for the three analytic cases, so that they share one compiled solve:
+# 40 sheath elements for the cantilever and the elastica, 24 in the endoscope for
+# its arc (each case's own loads and actuation are arguments).
+ANALYTIC = RobotConfig(n_sheath=40, n_endo=24, max_iters=80, tol=1e-9)
 
 
 def _solve_free(cfg, act, tip_force, dtype, grid):
@@ -58,7 +64,7 @@ def _act(ins, sb, ext, eb, dtype):
 
 
 def arc_case(dtype=jnp.float32) -> float:
-    cfg = RobotConfig(n_sheath=8, n_endo=24, max_iters=50, tol=1e-9)
+    cfg = ANALYTIC
     ls, e, bend = 0.05, 0.05, 1.2
     lb = cfg.endo_bend_length
     s = jax.jit(_solve_free, static_argnums=(0, 3))(
@@ -80,7 +86,7 @@ def _composite(cfg, ls, e):
 
 
 def cantilever_case(dtype=jnp.float32) -> float:
-    cfg = RobotConfig(n_sheath=24, n_endo=2, max_iters=50, tol=1e-9)
+    cfg = ANALYTIC
     ls, e, p = 0.1, cfg.extension_min, 1e-2
     eis, eie, length = _composite(cfg, ls, e)
     s = jax.jit(_solve_free, static_argnums=(0, 3))(
@@ -92,34 +98,48 @@ def cantilever_case(dtype=jnp.float32) -> float:
 
 
 def elastica(eis, eie, ls, length, force):
-    """Planar elastica, clamped at s=0 along +z, dead tip load (fx, fz); tip (x, z)."""
+    """Planar elastica, clamped at s=0 along +z, dead tip load (fx, fz) [N]; tip (x, z) [m].
+
+    Shooting on the base moment m0: the state (x, z, angle from +z towards +x,
+    moment) is integrated (DOP853, rtol 1e-12) over the sheath [0, ls] and the
+    bare endoscope [ls, length] separately, since EI jumps at ls, and m0 is
+    the root of the free tip's moment m(length) = 0 (``brentq`` within
+    |m0| <= |F| length, the most a tip load can bend the base by). A
+    collocation solver (``solve_bvp``) never meets its tolerance across that
+    jump: it hit its 200,000-node limit in about 13 s for the same answer to
+    1e-12 m.
+    """
     fx, fz = force
 
-    def ei(s):
-        return np.where(s <= ls, eis, eie)
+    def rhs(ei):
+        def f(s, y):
+            x, z, a, m = y
+            return [np.sin(a), np.cos(a), m / ei, -(np.cos(a) * fx - np.sin(a) * fz)]
+        return f
 
-    def rhs(s, y):  # y = x, z, angle from +z towards +x, moment
-        x, z, a, m = y
-        return np.vstack([np.sin(a), np.cos(a), m / ei(s), -(np.cos(a) * fx - np.sin(a) * fz)])
+    def tip(m0):
+        y = np.array([0.0, 0.0, 0.0, m0])
+        for (a, b), ei in (((0.0, ls), eis), ((ls, length), eie)):
+            if b > a:
+                y = solve_ivp(rhs(ei), (a, b), y, method="DOP853", rtol=1e-12,
+                              atol=1e-14).y[:, -1]
+        return y
 
-    def bc(y0, y1):
-        return np.array([y0[0], y0[1], y0[2], y1[3]])
-
-    s = np.linspace(0, length, 400)
-    guess = np.vstack([np.zeros_like(s), s, np.zeros_like(s), np.zeros_like(s)])
-    sol = solve_bvp(rhs, bc, s, guess, tol=1e-10, max_nodes=200000)
-    return sol.y[0, -1], sol.y[1, -1], sol.status
+    bound = np.hypot(fx, fz) * length
+    m0 = brentq(lambda m: tip(m)[3], -bound, bound, xtol=1e-15, rtol=1e-14)
+    x, z = tip(m0)[:2]
+    return x, z
 
 
 def large_deflection_case(dtype=jnp.float32) -> float:
-    cfg = RobotConfig(n_sheath=40, n_endo=2, max_iters=80, tol=1e-9)
+    cfg = ANALYTIC
     ls, e = 0.1, cfg.extension_min
     eis, eie, length = _composite(cfg, ls, e)
     p = 3.0 * eis / length**2
     s = jax.jit(_solve_free, static_argnums=(0, 3))(
         cfg, _act(ls, [0.0, 0.0], e, [0.0, 0.0], dtype), jnp.asarray([p, 0.0, 0.0], dtype),
         dtype, free_space_grid())
-    x, z, _ = elastica(eis, eie, ls, length, (p, 0.0))
+    x, z = elastica(eis, eie, ls, length, (p, 0.0))
     ref = np.array([x, 0.0, -z])
     tip0 = np.array([0.0, 0.0, -length])
     tip = np.asarray(s.nodes[-1], np.float64)
