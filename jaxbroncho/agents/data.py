@@ -42,8 +42,8 @@ class Normaliser:
         return (p - self.mean) / self.std
 
     @staticmethod
-    def fit(proprio: np.ndarray, floor: float = 1e-3) -> Normaliser:
-        """From samples (N, 3 n); each std floored at ``floor`` (proprio units).
+    def fit(proprio: np.ndarray, floor: float) -> Normaliser:
+        """From samples (N, 3 n); each std floored at ``floor`` (proprio units; no default).
 
         The floor keeps a coordinate the dataset hardly moved from turning a
         small excursion into a huge input: ``pipeline`` passes 2 mm

@@ -58,6 +58,10 @@ def _solve_free(cfg, act, tip_force, dtype, grid):
     return s
 
 
+# (cfg, dtype static): one compiled solve for the three cases, as they share ANALYTIC.
+_solve = jax.jit(_solve_free, static_argnums=(0, 3))
+
+
 def _act(ins, sb, ext, eb, dtype):
     return Actuation(jnp.asarray(ins, dtype), jnp.asarray(sb, dtype), jnp.asarray(ext, dtype),
                      jnp.asarray(eb, dtype))
@@ -67,7 +71,7 @@ def arc_case(dtype=jnp.float32) -> float:
     cfg = ANALYTIC
     ls, e, bend = 0.05, 0.05, 1.2
     lb = cfg.endo_bend_length
-    s = jax.jit(_solve_free, static_argnums=(0, 3))(
+    s = _solve(
         cfg, _act(ls, [0.0, 0.0], e, [bend, 0.0], dtype), jnp.zeros(3, dtype), dtype,
         free_space_grid())
     # World frame: z down the entry is -z; local x = world x.
@@ -89,7 +93,7 @@ def cantilever_case(dtype=jnp.float32) -> float:
     cfg = ANALYTIC
     ls, e, p = 0.1, cfg.extension_min, 1e-2
     eis, eie, length = _composite(cfg, ls, e)
-    s = jax.jit(_solve_free, static_argnums=(0, 3))(
+    s = _solve(
         cfg, _act(ls, [0.0, 0.0], e, [0.0, 0.0], dtype), jnp.asarray([p, 0.0, 0.0], dtype),
         dtype, free_space_grid())
     # delta = P int_0^L (L - s)^2 / EI(s) ds, piecewise.
@@ -136,7 +140,7 @@ def large_deflection_case(dtype=jnp.float32) -> float:
     ls, e = 0.1, cfg.extension_min
     eis, eie, length = _composite(cfg, ls, e)
     p = 3.0 * eis / length**2
-    s = jax.jit(_solve_free, static_argnums=(0, 3))(
+    s = _solve(
         cfg, _act(ls, [0.0, 0.0], e, [0.0, 0.0], dtype), jnp.asarray([p, 0.0, 0.0], dtype),
         dtype, free_space_grid())
     x, z = elastica(eis, eie, ls, length, (p, 0.0))

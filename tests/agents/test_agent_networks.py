@@ -93,7 +93,7 @@ def test_stage1_and_stage2_losses_decrease_and_stage2_freezes_stage1():
     cfg = tiny()
     agent, params = make(cfg)
     data = synthetic(cfg, n=32)
-    norm = Normaliser.fit(data.proprio)
+    norm = Normaliser.fit(data.proprio, 1e-3)
     before = pretrain.evaluate_loss(agent, params, norm, data, pretrain.stage1_loss)
     p1, hist = pretrain.fit(agent, params, norm, data, pretrain.stage1_loss,
                             pretrain.stage1_trained, 15, 8, 3e-3, jax.random.PRNGKey(1),
@@ -143,7 +143,7 @@ def test_every_variant_takes_a_ppo_step(fusion, modality):
     cfg = tiny(fusion, modality)
     agent, params = make(cfg)
     data = synthetic(cfg, n=8)
-    norm = Normaliser.fit(data.proprio)
+    norm = Normaliser.fit(data.proprio, 1e-3)
     batch = _batch(cfg, data)
     tx = make_optimizer(cfg.ppo, params)
     opt = tx.init(params)
@@ -166,7 +166,7 @@ def test_frozen_encoder_stays():
     cfg = tiny().replace(ppo=dataclasses.replace(TINY.ppo, freeze_encoder=True))
     agent, params = make(cfg)
     data = synthetic(cfg, n=8)
-    norm = Normaliser.fit(data.proprio)
+    norm = Normaliser.fit(data.proprio, 1e-3)
     batch = _batch(cfg, data)
     tx = make_optimizer(cfg.ppo, params)
     @jax.jit
