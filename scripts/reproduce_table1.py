@@ -5,11 +5,15 @@
     python scripts/reproduce_table1.py --tasks UL5 --methods aea bronchocopilot
     python scripts/reproduce_table1.py --tables-only  # the tables of the pairs finished so far
 
-Each (task, method) is a subprocess of the package's own commands, and its
-result is kept as ``ROOT/TASK/METHOD.json`` (ROOT: ``runs/table1``, or
-``runs/table1-quick``), with the command's log beside it; a finished pair is
-not run again, so a killed run continues where it stopped (``--redo`` runs
-the named pairs again). The methods:
+Each (task, method) is a subprocess of the package's own commands. Its run
+folder (checkpoints, the command's log) is ``ROOT/TASK/METHOD`` (ROOT:
+``runs/table1``, or ``runs/table1-quick``), and its result row, with the
+commit, date and machine that made it, is kept in ``OUT/table1-rows.json``
+(committed with the tables, so the table grows across sittings and machines;
+``ROOT/TASK/METHOD.json`` holds a copy). A finished pair is not run again, so a
+killed run continues where it stopped (``--redo`` runs the named pairs again),
+and the tables always hold every finished pair, whichever pairs a call names.
+The methods:
 
 - ``aea``: ``evaluate --method aea`` (the image-based centreline follower);
 - ``dqnn``: ``agents.dqn`` (a DQN on the images), then ``evaluate --method dqnn``;
@@ -34,6 +38,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -108,6 +114,50 @@ def parse(argv=None):
     if args.trials < 1 or args.seeds < 1 or args.dqnn_steps < 1:
         ap.error("--trials, --seeds and --dqnn-steps must be at least 1")
     return args
+
+
+def load_record(path: Path) -> dict[str, dict]:
+    """The finished pairs' rows kept in ``path`` (``OUT/TABLE-rows.json``), by key
+    ("TASK METHOD", "CASE gG"); none: empty. Committed with the tables, so a table
+    grows across sittings and machines: the run folders under ROOT (checkpoints,
+    logs) stay on the machine that ran them."""
+    if not path.exists():
+        return {}
+    rows = json.loads(path.read_text())
+    if not isinstance(rows, dict):
+        raise SystemExit(f"{path}: expected an object of rows by pair, got {type(rows).__name__}")
+    return rows
+
+
+def save_record(path: Path, record: dict[str, dict]) -> None:
+    """Write ``record`` to ``path`` (through a temporary file, so a killed run leaves
+    the old record whole)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def provenance() -> dict:
+    """Where a row was made: the commit (``-dirty`` with uncommitted changes), the
+    date, the machine's cores and processor."""
+    here = Path(__file__).resolve().parent
+
+    def git(*a):
+        done = subprocess.run(["git", *a], cwd=here, capture_output=True, text=True)
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    sha = git("rev-parse", "--short", "HEAD")
+    if sha and git("status", "--porcelain", "--untracked-files=no"):
+        sha += "-dirty"
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"commit": sha, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "machine": f"{os.cpu_count()} cores, {cpu}"}
 
 
 def _module(name: str, argv: list[str], log: Path) -> dict:
@@ -215,22 +265,30 @@ def write_tables(rows: list[dict], out: Path, args, missing: list[str] = ()) -> 
             f"{r['wall_s'] / 60:.0f} min |".replace(" ()", ""))
     lines += not_run_line(list(missing))
     lines += ["", "Made by `python scripts/reproduce_table1.py"
-              f"{' --quick' if args.quick else ''}`; each pair's command and log are in "
+              f"{' --quick' if args.quick else ''}`; the rows, with the commit and machine "
+              f"of each, in `{args.out}/table1-rows.json`; each pair's command and log in "
               f"`{args.root}/TASK/METHOD.log` (not committed)."]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
 
 
 def main(argv=None) -> None:
     args = parse(argv)
-    rows, missing = [], []
-    if args.tables_only:
-        missing = [f"{t} {LABELS[m]}" for t in args.tasks for m in args.methods
-                   if not (args.root / t / f"{m}.json").exists()]
+    path = args.out / "table1-rows.json"
+    record = load_record(path)
+
+    def tables():
+        keys = [(t, m) for t in TASKS for m in METHODS]
+        write_tables([record[f"{t} {m}"] for t, m in keys if f"{t} {m}" in record], args.out,
+                     args, [f"{t} {LABELS[m]}" for t, m in keys if f"{t} {m}" not in record])
+
     for task in args.tasks:
         for method in args.methods:
-            done = args.root / task / f"{method}.json"
+            key, done = f"{task} {method}", args.root / task / f"{method}.json"
+            if key in record and not args.redo:
+                print(f"{task} {method}: kept ({path})", flush=True)
+                continue
             if done.exists() and not args.redo:
-                row = json.loads(done.read_text())
+                record[key] = json.loads(done.read_text())
                 print(f"{task} {method}: kept ({done})", flush=True)
             elif args.tables_only:
                 print(f"{task} {method}: not run yet", flush=True)
@@ -238,16 +296,18 @@ def main(argv=None) -> None:
             else:
                 done.parent.mkdir(parents=True, exist_ok=True)
                 print(f"{task} {method}: running (log {done.with_suffix('.log')})", flush=True)
-                row = run_pair(task, method, args)
+                row = {**run_pair(task, method, args), **provenance()}
                 done.write_text(json.dumps(row, indent=1))  # only once it has finished
+                record[key] = row
                 print(f"{task} {method}: SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min",
                       flush=True)
-            rows.append(row)
-            write_tables(rows, args.out, args, missing)
-    if args.tables_only and not rows:
-        raise SystemExit(f"reproduce_table1: no finished pair under {args.root} among the "
-                         "named tasks and methods")
-    print(json.dumps({"rows": len(rows), "csv": str(args.out / "table1.csv"),
+            save_record(path, record)
+            tables()
+    if not record:
+        raise SystemExit(f"reproduce_table1: no finished pair in {path} or under {args.root} "
+                         "among the named tasks and methods")
+    tables()
+    print(json.dumps({"rows": len(record), "csv": str(args.out / "table1.csv"),
                       "md": str(args.out / "table1.md")}))
 
 

@@ -20,8 +20,11 @@ at generations 2 to 6, then counts successes over 80 trials. Here:
    --freeze-encoder --case CASE --task LOBE:G`` with the copied encoder, then
    ``evaluate`` over ``--seeds`` reset seeds of ``--trials`` trials.
 
-Each pair's result is ``ROOT/CASE/gG.json``, its command log beside it; a
-finished pair is not run again (``--redo`` runs the named pairs again). A pair
+Each pair's result row is kept in ``OUT/table2-rows.json`` (committed with the
+tables, with the commit, date and machine that made it; a copy in
+``ROOT/CASE/gG.json``, the command log beside it); a finished pair is not run
+again (``--redo`` runs the named pairs again), and the tables hold every
+finished pair, whichever a call names. A pair
 whose command fails is a 'failed' cell; the other pairs still run, the
 script exits non-zero at the end, and a second call runs the failed ones
 again. ROOT is
@@ -50,9 +53,12 @@ from reproduce_table1 import (  # noqa: E402  (the same subprocess contract and 
     QUICK_TRAIN,
     _fmt,
     _module,
+    load_record,
     not_run_line,
+    provenance,
     run_arguments,
     run_defaults,
+    save_record,
     write_csv,
 )
 
@@ -209,21 +215,31 @@ def write_tables(rows: list[dict], out: Path, args, missing: list[str] = ()) -> 
               "4070); ours is the stage III command's wall time on this machine, compilation "
               "included.", "", "Made by `python scripts/reproduce_table2.py"
               f"{' --quick' if args.quick else ''}`; each pair's commands and log are in "
-              f"`{args.root}/CASE/gG.log` (not committed)."]
+              f"`{args.root}/CASE/gG.log` (not committed); the rows in "
+              f"`{args.out}/table2-rows.json`."]
     (out / "table2.md").write_text("\n".join(lines) + "\n")
 
 
 def main(argv=None) -> None:
     args = parse(argv)
-    rows, source, failed, missing = [], None, [], []
-    if args.tables_only:
-        missing = [f"{c} gen {g}" for c in args.cases for g in args.generations
-                   if not (args.root / c / f"g{g}.json").exists()]
+    path = args.out / "table2-rows.json"
+    record = load_record(path)
+    source, failed = None, {}  # failed: this call's failed pairs, in its tables, not kept
+
+    def tables():
+        rows = {**record, **failed}
+        keys = [(c, g) for c in CASES for g in GENERATIONS]
+        write_tables([rows[f"{c} g{g}"] for c, g in keys if f"{c} g{g}" in rows], args.out,
+                     args, [f"{c} gen {g}" for c, g in keys if f"{c} g{g}" not in rows])
+
     for case in args.cases:
         for g in args.generations:
-            done = args.root / case / f"g{g}.json"
+            key, done = f"{case} g{g}", args.root / case / f"g{g}.json"
+            if key in record and not args.redo:
+                print(f"{case} gen {g}: kept ({path})", flush=True)
+                continue
             if done.exists() and not args.redo:
-                row = json.loads(done.read_text())
+                record[key] = json.loads(done.read_text())
                 print(f"{case} gen {g}: kept ({done})", flush=True)
             elif args.tables_only:
                 print(f"{case} gen {g}: not run yet", flush=True)
@@ -234,22 +250,27 @@ def main(argv=None) -> None:
                 print(f"{case} gen {g}: running (log {done.with_suffix('.log')})", flush=True)
                 row = run_pair(case, g, source, args)
                 if row.get("failed"):  # one pair's command failed: the others still run
-                    failed.append(f"{case} gen {g}")
+                    failed[key] = row
                     print(f"{case} gen {g}: FAILED: {row['failed']}", flush=True)
-                else:
-                    done.write_text(json.dumps(row, indent=1))  # only once it has finished
-                    print(f"{case} gen {g}: SR {_fmt(row['sr'])}%"
-                          + (f" in {row['train_s'] / 60:.0f} min" if row["train_s"] else
-                             f" ({row.get('note', '')})"), flush=True)
-            rows.append(row)
-            write_tables(rows, args.out, args, missing)
-    if args.tables_only and not rows:
-        raise SystemExit(f"reproduce_table2: no finished pair under {args.root} among the "
-                         "named cases and generations")
-    print(json.dumps({"rows": len(rows), "failed": failed, "csv": str(args.out / "table2.csv"),
-                      "md": str(args.out / "table2.md")}))
+                    tables()
+                    continue
+                row.update(provenance())
+                done.write_text(json.dumps(row, indent=1))  # only once it has finished
+                record[key] = row
+                print(f"{case} gen {g}: SR {_fmt(row['sr'])}%"
+                      + (f" in {row['train_s'] / 60:.0f} min" if row["train_s"] else
+                         f" ({row.get('note', '')})"), flush=True)
+            save_record(path, record)
+            tables()
+    if not record and not failed:
+        raise SystemExit(f"reproduce_table2: no finished pair in {path} or under {args.root} "
+                         "among the named cases and generations")
+    tables()
+    names = [f"{r['case']} gen {r['generation']}" for r in failed.values()]
+    print(json.dumps({"rows": len(record) + len(failed), "failed": names,
+                      "csv": str(args.out / "table2.csv"), "md": str(args.out / "table2.md")}))
     if failed:  # not kept as finished: a second call runs them again
-        raise SystemExit(f"reproduce_table2: {len(failed)} pair(s) failed: {', '.join(failed)}")
+        raise SystemExit(f"reproduce_table2: {len(failed)} pair(s) failed: {', '.join(names)}")
 
 
 if __name__ == "__main__":

@@ -91,3 +91,39 @@ def test_a_pair_keeps_how_its_trials_ended(table1, tmp_path, monkeypatch):
     assert seen[0][0] == "jaxbroncho.evaluate" and "--method" in seen[0][1]
     assert row["sr"] == 12.5 and row["f_max"] == 15.0 and row["trials"] == 8
     assert row["exits"] == {"success": 1, "time": 7} and row["generation_reached"] == 2.5
+
+
+def test_the_record_keeps_rows_from_another_machine(table1, tmp_path, monkeypatch):
+    """A pair kept in OUT/table1-rows.json (committed) is not run again on a machine
+    without its run folder; a new pair joins the record with its provenance."""
+    calls = []
+
+    def fake(task, method, args):
+        calls.append((task, method))
+        return {"method": method, "task": task, "sr": 80.0, "sr_std": 0.0, "na": 90.0,
+                "tl": 1.0, "f_max": 15.0, "f_avg": 5.0, "wall_s": 60.0, "trials": 80,
+                "seeds": 3}
+
+    monkeypatch.setattr(table1, "run_pair", fake)
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = {"method": "bronchocopilot", "task": "LL5", "sr": 100.0, "sr_std": 0.0,
+               "na": 78.0, "tl": 0.91, "f_max": 18.6, "f_avg": 3.4, "wall_s": 1260.0}
+    (out / "table1-rows.json").write_text(json.dumps({"LL5 bronchocopilot": earlier}))
+    argv = ["--tasks", "LL5", "--methods", "sum", "bronchocopilot",
+            "--root", str(tmp_path / "fresh-runs"), "--out", str(out)]
+    table1.main(argv)
+    assert calls == [("LL5", "sum")]
+    record = json.loads((out / "table1-rows.json").read_text())
+    assert record["LL5 bronchocopilot"] == earlier
+    assert {"commit", "date", "machine"} <= set(record["LL5 sum"])
+    rows = list(csv.DictReader((out / "table1.csv").open()))
+    # the canonical order (task, then method), whatever the call named
+    assert [(r["method"], r["sr"]) for r in rows] == [("sum", "80.0"), ("bronchocopilot", "100.0")]
+    md = (out / "table1.md").read_text()
+    assert "| BronchoCopilot | LL5 | 100.0 +- 0.0 (91.3) | 78 (270) |" in md
+    assert "Not run yet (19):" in md
+    # --redo runs a recorded pair again and replaces its row
+    table1.main(argv[:3] + ["bronchocopilot"] + argv[5:] + ["--redo"])
+    assert calls[-1] == ("LL5", "bronchocopilot")
+    assert json.loads((out / "table1-rows.json").read_text())["LL5 bronchocopilot"]["sr"] == 80.0

@@ -55,15 +55,17 @@ def test_tables_and_resume(table2, tmp_path, monkeypatch, capsys):
     assert calls == [] and sources == []
     table2.main(argv[:3] + ["--generations", "2", "--root", str(tmp_path / "runs"), "--redo"])
     assert calls == [("case1", 2)]
-    # --tables-only: the finished pairs' tables, nothing run (no encoder either).
+    # --tables-only: every finished pair's tables (not only the named ones), nothing
+    # run (no encoder either), the unfinished pairs listed.
     calls.clear()
     sources.clear()
     table2.main(["--quick", "--cases", "case1", "case2", "--generations", "2",
                  "--root", str(tmp_path / "runs"), "--tables-only"])
     assert calls == [] and sources == []
     md = (tmp_path / "runs" / "table2.md").read_text()
-    assert "| case1 | 50.0 LUL (100.0) | 10 min a target |" in md
-    assert "Not run yet (1): case2 gen 2." in md
+    assert "| case1 | 50.0 LUL (100.0) | - (59.8) | 10 min a target |" in md
+    assert "| case3 | 50.0 LUL (100.0) | - (76.6) | 10 min a target |" in md
+    assert "Not run yet (11): case1 gen 3, case1 gen 4, case1 gen 5, case2 gen 2," in md
 
 
 def test_bad_arguments_are_refused(table2, tmp_path):
