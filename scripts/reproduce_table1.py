@@ -160,6 +160,47 @@ def provenance() -> dict:
             "machine": f"{os.cpu_count()} cores, {cpu}"}
 
 
+def resume(pairs, record: dict[str, dict], path: Path, args, run, tables, summary,
+           failed: dict[str, dict] | None = None) -> None:
+    """Run the named pairs not finished yet; keep the finished ones.
+
+    ``pairs``: ``(key, label, done)`` triples, ``done`` the pair's ``.json`` in its
+    run folder (written only once it has finished). A pair in ``record`` (the
+    committed rows, ``path``) or with a ``done`` file is kept unless ``args.redo``;
+    with ``args.tables_only`` nothing runs. ``run(key)`` trains and evaluates one
+    pair and returns its row; a row with ``"failed"`` goes into ``failed`` (shown
+    in the tables, not kept, so a next call runs it again) and the others still
+    run. After each pair the record is saved and ``tables()`` rewrites the tables;
+    ``summary(row)`` is the progress line's tail."""
+    for key, label, done in pairs:
+        if key in record and not args.redo:
+            print(f"{label}: kept ({path})", flush=True)
+            continue
+        if done.exists() and not args.redo:
+            record[key] = json.loads(done.read_text())
+            print(f"{label}: kept ({done})", flush=True)
+        elif args.tables_only:
+            print(f"{label}: not run yet", flush=True)
+            continue
+        else:
+            done.parent.mkdir(parents=True, exist_ok=True)
+            print(f"{label}: running (log {done.with_suffix('.log')})", flush=True)
+            row = run(key)
+            if row.get("failed"):
+                if failed is None:
+                    raise SystemExit(f"{label}: failed: {row['failed']}")
+                failed[key] = row
+                print(f"{label}: FAILED: {row['failed']}", flush=True)
+                tables()
+                continue
+            row.update(provenance())
+            done.write_text(json.dumps(row, indent=1))  # only once it has finished
+            record[key] = row
+            print(f"{label}: {summary(row)}", flush=True)
+        save_record(path, record)
+        tables()
+
+
 def _module(name: str, argv: list[str], log: Path) -> dict:
     """Run ``python -m name argv --json``; its last stdout line as a dict.
     Its stderr goes to ``log``; a failure raises ``SystemExit`` naming the log."""
@@ -281,28 +322,10 @@ def main(argv=None) -> None:
         write_tables([record[f"{t} {m}"] for t, m in keys if f"{t} {m}" in record], args.out,
                      args, [f"{t} {LABELS[m]}" for t, m in keys if f"{t} {m}" not in record])
 
-    for task in args.tasks:
-        for method in args.methods:
-            key, done = f"{task} {method}", args.root / task / f"{method}.json"
-            if key in record and not args.redo:
-                print(f"{task} {method}: kept ({path})", flush=True)
-                continue
-            if done.exists() and not args.redo:
-                record[key] = json.loads(done.read_text())
-                print(f"{task} {method}: kept ({done})", flush=True)
-            elif args.tables_only:
-                print(f"{task} {method}: not run yet", flush=True)
-                continue
-            else:
-                done.parent.mkdir(parents=True, exist_ok=True)
-                print(f"{task} {method}: running (log {done.with_suffix('.log')})", flush=True)
-                row = {**run_pair(task, method, args), **provenance()}
-                done.write_text(json.dumps(row, indent=1))  # only once it has finished
-                record[key] = row
-                print(f"{task} {method}: SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min",
-                      flush=True)
-            save_record(path, record)
-            tables()
+    resume([(f"{t} {m}", f"{t} {m}", args.root / t / f"{m}.json")
+            for t in args.tasks for m in args.methods],
+           record, path, args, lambda key: run_pair(*key.split(), args), tables,
+           lambda row: f"SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min")
     if not record:
         raise SystemExit(f"reproduce_table1: no finished pair in {path} or under {args.root} "
                          "among the named tasks and methods")

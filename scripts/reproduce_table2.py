@@ -55,10 +55,9 @@ from reproduce_table1 import (  # noqa: E402  (the same subprocess contract and 
     _module,
     load_record,
     not_run_line,
-    provenance,
+    resume,
     run_arguments,
     run_defaults,
-    save_record,
     write_csv,
 )
 
@@ -232,36 +231,19 @@ def main(argv=None) -> None:
         write_tables([rows[f"{c} g{g}"] for c, g in keys if f"{c} g{g}" in rows], args.out,
                      args, [f"{c} gen {g}" for c, g in keys if f"{c} g{g}" not in rows])
 
-    for case in args.cases:
-        for g in args.generations:
-            key, done = f"{case} g{g}", args.root / case / f"g{g}.json"
-            if key in record and not args.redo:
-                print(f"{case} gen {g}: kept ({path})", flush=True)
-                continue
-            if done.exists() and not args.redo:
-                record[key] = json.loads(done.read_text())
-                print(f"{case} gen {g}: kept ({done})", flush=True)
-            elif args.tables_only:
-                print(f"{case} gen {g}: not run yet", flush=True)
-                continue
-            else:
-                source = source or source_encoder(args)
-                done.parent.mkdir(parents=True, exist_ok=True)
-                print(f"{case} gen {g}: running (log {done.with_suffix('.log')})", flush=True)
-                row = run_pair(case, g, source, args)
-                if row.get("failed"):  # one pair's command failed: the others still run
-                    failed[key] = row
-                    print(f"{case} gen {g}: FAILED: {row['failed']}", flush=True)
-                    tables()
-                    continue
-                row.update(provenance())
-                done.write_text(json.dumps(row, indent=1))  # only once it has finished
-                record[key] = row
-                print(f"{case} gen {g}: SR {_fmt(row['sr'])}%"
-                      + (f" in {row['train_s'] / 60:.0f} min" if row["train_s"] else
-                         f" ({row.get('note', '')})"), flush=True)
-            save_record(path, record)
-            tables()
+    def run(key):
+        nonlocal source
+        source = source or source_encoder(args)
+        case, g = key.split()
+        return run_pair(case, int(g[1:]), source, args)
+
+    resume([(f"{c} g{g}", f"{c} gen {g}", args.root / c / f"g{g}.json")
+            for c in args.cases for g in args.generations],
+           record, path, args, run, tables,
+           lambda row: f"SR {_fmt(row['sr'])}%" + (f" in {row['train_s'] / 60:.0f} min"
+                                                   if row["train_s"] else
+                                                   f" ({row.get('note', '')})"),
+           failed)
     if not record and not failed:
         raise SystemExit(f"reproduce_table2: no finished pair in {path} or under {args.root} "
                          "among the named cases and generations")
