@@ -148,7 +148,9 @@ def provenance() -> dict:
         return done.stdout.strip() if done.returncode == 0 else None
 
     sha = git("rev-parse", "--short", "HEAD")
-    if sha and git("status", "--porcelain", "--untracked-files=no"):
+    # The tables and the record this script writes itself do not make a row dirty.
+    if sha and git("status", "--porcelain", "--untracked-files=no", "--", ":/",
+                   ":(top,exclude)docs/results"):
         sha += "-dirty"
     cpu = platform.processor() or platform.machine()
     try:
