@@ -92,8 +92,8 @@ def test_receding_horizon_reaches_a_generation_3_target(env, starts):
     # Increments of at most one action's step per actuator: 3 mm of insertion
     # and extension each, so the tip moves at most a few mm a step; every step
     # but a distance exit's own, where the tip left the path (start 1 above: 41 mm
-    # in its 20th step, a jump to another equilibrium not diagnosed yet, issue 27's
-    # note of 2026-12-25).
+    # in its 20th step: one Newton step through the wall, docs/log/physics.md of
+    # 2026-12-25, its fix on the branch wall-trust-region).
     moves = np.linalg.norm(np.diff(res.tips, axis=1), axis=-1)  # (4, max_steps)
     for i in range(4):
         if res.reason[i] == EXIT_DISTANCE:
