@@ -163,7 +163,7 @@ def provenance() -> dict:
 
 
 def resume(pairs, record: dict[str, dict], path: Path, args, run, tables, summary,
-           failed: dict[str, dict] | None = None) -> None:
+           failed: dict[str, dict]) -> None:
     """Run the named pairs not finished yet; keep the finished ones.
 
     ``pairs``: ``(key, label, done)`` triples, ``done`` the pair's ``.json`` in its
@@ -189,8 +189,6 @@ def resume(pairs, record: dict[str, dict], path: Path, args, run, tables, summar
             print(f"{label}: running (log {done.with_suffix('.log')})", flush=True)
             row = run(key)
             if row.get("failed"):
-                if failed is None:
-                    raise SystemExit(f"{label}: failed: {row['failed']}")
                 failed[key] = row
                 print(f"{label}: FAILED: {row['failed']}", flush=True)
                 tables()
@@ -327,7 +325,8 @@ def main(argv=None) -> None:
     resume([(f"{t} {m}", f"{t} {m}", args.root / t / f"{m}.json")
             for t in args.tasks for m in args.methods],
            record, path, args, lambda key: run_pair(*key.split(), args), tables,
-           lambda row: f"SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min")
+           lambda row: f"SR {_fmt(row['sr'])}% in {row['wall_s'] / 60:.0f} min",
+           failed={})  # run_pair raises on a failed command: none are collected
     if not record:
         raise SystemExit(f"reproduce_table1: no finished pair in {path} or under {args.root} "
                          "among the named tasks and methods")
